@@ -1,0 +1,1 @@
+"""The Decision Transformer: model, dataset reader, training and rollout policy (to come)."""

@@ -1,0 +1,146 @@
+"""`intersect`: the suite's command line. Every user error is one line on stderr and exit status 2."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from experiments.registry import BASELINES, CONTROLLERS
+from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
+from networks import NETWORKS
+from sumo_bridge.env import EnvConfig
+from sumo_bridge.errors import ConfigError, IntersectError
+from sumo_bridge.scenarios import ScenarioConfig
+
+EXIT_USER_ERROR = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not argparse's usage block
+        raise ConfigError(message)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=int, default=5, help="vehicles per scenario (1..12)")
+    p.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
+    p.add_argument("--seed", type=int, default=0, help="scenario seed")
+    p.add_argument("--stream", default="test", help="scenario stream: 'test' (default) or 'train'")
+    p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="intersect", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sim = sub.add_parser("simulate", help="run one controller on many scenarios, write episodes.csv")
+    sim.add_argument("--network", default="four_way", help=f"one of {', '.join(NETWORKS)}")
+    sim.add_argument("--controller", required=True, help=f"one of {', '.join(CONTROLLERS)}")
+    sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
+    sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
+    _common(sim)
+    base = sub.add_parser("baselines", help="every baseline on both networks: episodes.csv, summary.csv")
+    _common(base)
+    return parser
+
+
+def prepare_out_dir(path: Path) -> Path:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create output folder {path}: {exc.strerror or exc}") from exc
+    if not os.access(path, os.W_OK):
+        raise ConfigError(f"output folder {path} is not writable")
+    return path
+
+
+def _job(args: argparse.Namespace, network: str, controller: str, trajectories: bool = False,
+         net_file: str | None = None) -> SimulateJob:
+    env = EnvConfig(network=network)
+    scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
+    return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
+                       env=env, scenario=scen, trajectories=trajectories, net_path=net_file)
+
+
+def _validate(args: argparse.Namespace) -> None:
+    if args.stream not in ("test", "train"):
+        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: test, train)")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    ScenarioConfig(n_vehicles=args.vehicles)
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    _validate(args)
+    if args.net_file is not None and not Path(args.net_file).is_file():
+        raise ConfigError(f"net file not found: {args.net_file}")
+    job = _job(args, args.network, args.controller, args.trajectories, args.net_file)
+    out = prepare_out_dir(args.out)
+    episodes, trajectories = simulate(job, args.workers or default_workers(), progress=not args.no_progress)
+    if trajectories is not None:
+        write_csv_atomic(trajectories, out / "trajectories.csv")
+    write_csv_atomic(episodes, out / "episodes.csv")
+    print(format_table(summary_table(episodes)))
+
+
+def summary_table(episodes: pd.DataFrame) -> pd.DataFrame:
+    """Per network and controller: means over scenarios, collision and stuck rates."""
+    g = episodes.groupby(["network", "controller"], sort=False)
+    return pd.DataFrame({
+        "episodes": g.size(),
+        "avg_return": g["return"].mean().round(2),
+        "avg_length_s": g["length_s"].mean().round(2),
+        "collision_rate": g["collision"].mean().round(3),
+        "mean_delay_s": g["mean_delay_s"].mean().round(2),
+        "stuck_rate": g["stuck"].mean().round(3),
+        "max_abs_accel_mps2": g["max_abs_accel_mps2"].max().round(2),
+    }).reset_index()
+
+
+def format_table(table: pd.DataFrame) -> str:
+    """A markdown table, without needing the tabulate package."""
+    cols = list(table.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    return "\n".join(lines)
+
+
+def cmd_baselines(args: argparse.Namespace) -> None:
+    _validate(args)
+    out = prepare_out_dir(args.out)
+    workers = args.workers or default_workers()
+    frames = []
+    for network in NETWORKS:
+        for controller in BASELINES:
+            episodes, _ = simulate(_job(args, network, controller), workers, progress=not args.no_progress)
+            frames.append(episodes)
+    episodes = pd.concat(frames, ignore_index=True)
+    table = summary_table(episodes)
+    write_csv_atomic(episodes, out / "episodes.csv")
+    write_csv_atomic(table, out / "summary.csv")
+    print(format_table(table))
+    print(f"\nwrote {out / 'episodes.csv'} and {out / 'summary.csv'}")
+
+
+COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        COMMANDS[args.command](args)
+    except IntersectError as exc:
+        print(f"intersect: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("intersect: interrupted; no output was finished", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,24 @@
+"""Controllers by name: what `--controller` accepts."""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from sumo_bridge.controllers import SumoRules, Uncoordinated
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.types import Controller
+
+CONTROLLERS: dict[str, Callable[[], Controller]] = {
+    "uncoordinated": Uncoordinated,
+    "sumo-priority": lambda: SumoRules("sumo-priority", "priority"),
+    "sumo-right-before-left": lambda: SumoRules("sumo-right-before-left", "right_before_left"),
+    "sumo-allway-stop": lambda: SumoRules("sumo-allway-stop", "allway_stop"),
+    "sumo-tls": lambda: SumoRules("sumo-tls", "traffic_light"),
+}
+BASELINES: tuple[str, ...] = tuple(CONTROLLERS)
+"""The controllers the main job compares."""
+
+
+def make_controller(name: str) -> Controller:
+    if name not in CONTROLLERS:
+        raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
+    return CONTROLLERS[name]()

@@ -1,0 +1,138 @@
+"""Batch simulation: many scenarios of one controller, over worker processes, to tables.
+
+Each worker process owns one SUMO session (libsumo allows one per process) and reuses it for all the
+scenarios it is given. Scenario i depends only on (stream, seed, i), and results are put back in
+scenario order, so the tables do not depend on the number of workers.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from experiments.registry import make_controller
+from sumo_bridge.env import EnvConfig, IntersectionEnv
+from sumo_bridge.episode import EpisodeRecord, run_episode
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+from sumo_bridge.types import DRIVING
+
+EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
+                   "collision", "collision_sumo", "collision_geometric", "mean_delay_s", "stuck",
+                   "vehicles_left", "steps", "max_abs_accel_mps2")
+TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
+                      "length_m", "width_m", "accel_mps2")
+
+
+@dataclass(frozen=True)
+class SimulateJob:
+    """One batch: `scenarios` scenarios of `controller` on `env.network`."""
+
+    controller: str
+    scenarios: int = 100
+    seed: int = 0
+    stream: str = "test"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    trajectories: bool = False
+    net_path: str | None = None
+    """A user's net to run on instead of the built one."""
+
+    def __post_init__(self) -> None:
+        make_controller(self.controller)
+        if self.scenarios < 1:
+            raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+
+
+_ENVS: dict[tuple, IntersectionEnv] = {}
+"""This process's environment per (config, junction type, net); libsumo holds one simulation per process."""
+
+
+def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
+    key = (job.env, junction_type, job.net_path)
+    if key not in _ENVS:
+        _ENVS.clear()
+        _ENVS[key] = IntersectionEnv(job.env, junction_type, None if job.net_path is None else Path(job.net_path))
+    return _ENVS[key]
+
+
+def trajectory_rows(record: EpisodeRecord, length_m: float, width_m: float) -> list[tuple]:
+    """One row per driving vehicle per step; `accel_mps2` is what the following step applied."""
+    routes = [f"{v.origin}_to_{v.destination}" for v in record.scenario.vehicles]
+    rows = []
+    last = len(record.observations) - 1
+    for t, obs in enumerate(record.observations):
+        for i in np.flatnonzero(obs.status == DRIVING):
+            accel = float(record.actions_mps2[t, i]) if t < last else float("nan")
+            rows.append((record.scenario.index, obs.time_s, int(i), routes[i], obs.state[i, 0], obs.state[i, 1],
+                         obs.state[i, 2], obs.angle_deg[i], length_m, width_m, accel))
+    return rows
+
+
+def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
+    """Run scenarios `indices` of the job in this process."""
+    controller = make_controller(job.controller)
+    env = _env_for(job, controller.junction_type)
+    out = []
+    for index in indices:
+        scenario = make_scenario(job.env.network, job.scenario, job.stream, job.seed, index)
+        record = run_episode(env, controller, scenario)
+        row = {"scenario": index, "network": job.env.network, "controller": job.controller,
+               "vehicles": job.scenario.n_vehicles, "seed": job.seed, "stream": job.stream, **record.metrics}
+        traj = trajectory_rows(record, job.env.vehicle.length_m, job.env.vehicle.width_m) if job.trajectories else []
+        out.append((row, traj))
+    return out
+
+
+def _chunks(n: int, workers: int) -> list[list[int]]:
+    size = max(1, min(25, n // (workers * 4) or 1))
+    return [list(range(k, min(k + size, n))) for k in range(0, n, size)]
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def simulate(job: SimulateJob, workers: int = 1, progress: bool = True) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    """Episodes table (one row per scenario) and, if asked, the trajectories table."""
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    chunks = _chunks(job.scenarios, workers)
+    bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}", disable=not progress,
+               leave=False)
+    results: list[tuple[dict, list[tuple]]] = []
+    if workers == 1:
+        for chunk in chunks:
+            results.extend(run_chunk(job, chunk))
+            bar.update(len(chunk))
+    else:
+        ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
+        with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=ctx) as pool:
+            for part in pool.map(run_chunk, [job] * len(chunks), chunks):
+                results.extend(part)
+                bar.update(len(part))
+    bar.close()
+    episodes = pd.DataFrame([r for r, _ in results], columns=list(EPISODE_COLUMNS))
+    trajectories = None
+    if job.trajectories:
+        trajectories = pd.DataFrame([row for _, t in results for row in t], columns=list(TRAJECTORY_COLUMNS))
+    return episodes, trajectories
+
+
+def write_csv_atomic(frame: pd.DataFrame, path: Path) -> None:
+    """Write to a temporary name beside `path`, then rename: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        frame.to_csv(tmp, index=False)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

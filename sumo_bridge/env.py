@@ -1,0 +1,242 @@
+"""One episode at a time on the process's SUMO session: reset, step, reward, metrics.
+
+`IntersectionEnv.step` is a template of small hooks: apply the accelerations, simulate one step,
+register departures and arrivals, observe, find collisions, compute the reward, decide the end.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sumo_bridge.errors import ConfigError, InsertionError
+from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
+from sumo_bridge.netbuild import JUNCTION_TYPES, net_file
+from sumo_bridge.routes import RoutePath, load_routes, route_id
+from sumo_bridge.scenarios import Scenario, check_network
+from sumo_bridge.session import StepEvents, SumoSession, VehicleType
+from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The simulated world and the paper's reward r = sum_i c1 (v_i - v_min)/(v_max - v_min) - c2 collision_i."""
+
+    network: str = "four_way"
+    dt_s: float = 0.1
+    """Simulation step [s]."""
+    v_max_mps: float = 13.89
+    """Speed limit, the top of the speed clip and of the reward's normalisation [m/s]."""
+    v_min_mps: float = 0.0
+    accel_limit_mps2: float = 1.5
+    """Commanded accelerations are clipped to [-limit, limit] [m/s^2]."""
+    reward_speed_weight: float = 1.0
+    """c1: reward per step of a vehicle driving at v_max."""
+    reward_collision_penalty: float = 100.0
+    """c2: charged once to each vehicle the first time it collides."""
+    end_on_collision: bool = True
+    max_episode_s: float = 120.0
+    """An episode still running after this is truncated and its vehicles count as stuck [s]."""
+    vehicle: VehicleType = field(default_factory=VehicleType)
+
+    def __post_init__(self) -> None:
+        check_network(self.network)
+        if self.dt_s <= 0 or self.max_episode_s <= 0:
+            raise ConfigError("dt_s and max_episode_s must be > 0")
+        if not 0 <= self.v_min_mps < self.v_max_mps:
+            raise ConfigError(f"need 0 <= v_min_mps < v_max_mps, got {self.v_min_mps}, {self.v_max_mps}")
+        if self.accel_limit_mps2 <= 0:
+            raise ConfigError(f"accel_limit_mps2 must be > 0, got {self.accel_limit_mps2}")
+
+
+@dataclass(frozen=True)
+class StepResult:
+    obs: Observation
+    reward: float
+    terminated: bool
+    truncated: bool
+    collided: tuple[tuple[int, int], ...]
+    """Pairs of vehicle indices found colliding in this step, by either check."""
+
+
+def free_flow_steps(route_pos_m: float, speed_mps: float, route: RoutePath, cfg: EnvConfig) -> int:
+    """Steps a lone vehicle needs from here to leave, accelerating at the limit up to v_max."""
+    s, v, steps = route_pos_m, speed_mps, 0
+    while s <= route.length_m:
+        v = min(v + cfg.accel_limit_mps2 * cfg.dt_s, cfg.v_max_mps)
+        s += v * cfg.dt_s
+        steps += 1
+    return steps
+
+
+class IntersectionEnv:
+    """Episodes of one network and junction type on this process's SUMO session."""
+
+    def __init__(self, cfg: EnvConfig, junction_type: str = "priority", net_path: Path | None = None) -> None:
+        """`net_path` replaces the built net with a user's net of the same layout (edge ids `A_in`, `A_out`)."""
+        if junction_type not in JUNCTION_TYPES:
+            raise ConfigError(f"unknown junction type '{junction_type}' (known: {', '.join(JUNCTION_TYPES)})")
+        self.cfg = cfg
+        self.junction_type = junction_type
+        path = net_file(cfg.network, junction_type) if net_path is None else Path(net_path)
+        self.session = SumoSession(path, cfg.dt_s, cfg.vehicle)
+        self.routes: dict[str, RoutePath] = load_routes(path, cfg.network)
+        for r in self.routes.values():
+            self.session.add_route(r.route_id, r.edges)
+        self._episode = 0
+
+    # ---- episode start -------------------------------------------------------------------------
+    def reset(self, scenario: Scenario, drive: bool = True) -> Observation:
+        """Start an episode; with `drive` the caller sets every speed, else SUMO's own rules do."""
+        if scenario.network != self.cfg.network:
+            raise ConfigError(f"scenario is for {scenario.network}, the env runs {self.cfg.network}")
+        if drive:
+            self.session.clear()
+        else:
+            self.session.reload()
+        self._episode += 1
+        self.drive = drive
+        n = len(scenario.vehicles)
+        self.scenario = scenario
+        # Ids depend on the slot alone: SUMO breaks some ties by vehicle id, so results must not see history.
+        self.ids = [f"v{i:02d}" for i in range(n)]
+        self._index = {vid: i for i, vid in enumerate(self.ids)}
+        self.vehicle_routes = tuple(self.routes[route_id(v.origin, v.destination)] for v in scenario.vehicles)
+        self.entry_steps = np.array([round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles])
+        start = self.session.step_index
+        for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
+            self.session.add_vehicle(vid, route.route_id, start + int(k), v.entry_speed_mps)
+        self._init_state(n)
+        self.step_count = -1
+        return self._advance().obs
+
+    def _init_state(self, n: int) -> None:
+        # Per-vehicle state lives in plain lists: for at most 12 vehicles a step costs far less in
+        # Python arithmetic than in numpy calls, and the step is the hot path of every tool.
+        routes = self.vehicle_routes
+        self.status = [WAITING] * n
+        self.route_pos = [0.0] * n
+        self.speed = [0.0] * n
+        self.xy = [tuple(r.points_xy_m[0]) for r in routes]
+        self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
+        self.dest = [tuple(r.destination_xy_m) for r in routes]
+        self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
+        self.depart_step = [-1] * n
+        self.exit_step = [-1] * n
+        self.free_flow = [0] * n
+        self.collided = [False] * n
+        self.collision_sumo = False
+        self.collision_geometric = False
+
+    @property
+    def context(self) -> EpisodeContext:
+        c = self.cfg
+        return EpisodeContext(self.scenario, self.vehicle_routes, c.dt_s, c.v_max_mps, c.accel_limit_mps2,
+                              c.vehicle.length_m, c.vehicle.width_m)
+
+    # ---- one step --------------------------------------------------------------------------------
+    def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:
+        """Advance one step; `accel_mps2` (n,) is required when driving and ignored otherwise."""
+        if self.drive:
+            if accel_mps2 is None or np.shape(accel_mps2) != (len(self.speed),):
+                raise ValueError(f"need {len(self.speed)} accelerations, got {np.shape(accel_mps2)}")
+            self._apply(np.asarray(accel_mps2, dtype=float).tolist())
+        return self._advance()
+
+    def commanded_speed(self, speed_mps: float, accel_mps2: float) -> float:
+        """clip(v + clip(a) dt, 0, v_max) [m/s]; a NaN acceleration counts as 0."""
+        lim = self.cfg.accel_limit_mps2
+        a = 0.0 if accel_mps2 != accel_mps2 else min(max(accel_mps2, -lim), lim)
+        return min(max(speed_mps + a * self.cfg.dt_s, 0.0), self.cfg.v_max_mps)
+
+    def _apply(self, accel_mps2: list[float]) -> None:
+        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
+        if driving:
+            speeds = [self.commanded_speed(self.speed[i], accel_mps2[i]) for i in driving]
+            self.session.set_speeds([self.ids[i] for i in driving], speeds)
+
+    def _advance(self) -> StepResult:
+        events = self.session.step()
+        self.step_count += 1
+        self._register(events)
+        self._observe()
+        pairs = self._collisions(events)
+        reward = self._reward(pairs)
+        return StepResult(self.observation(), reward, self._terminated(pairs), self._truncated(), pairs)
+
+    def _register(self, events: StepEvents) -> None:
+        for vid in events.arrived:
+            i = self._index.get(vid)
+            if i is not None:
+                self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
+                self.route_pos[i] = self.vehicle_routes[i].length_m
+                self.xy[i] = self.dest[i]
+        for vid in events.departed:
+            i = self._index.get(vid)
+            if i is not None:
+                self.status[i], self.depart_step[i] = DRIVING, self.step_count
+                if self.drive:
+                    self.session.take_control(vid)
+        for i, st in enumerate(self.status):
+            if st == WAITING and self.entry_steps[i] <= self.step_count:
+                v = self.scenario.vehicles[i]
+                raise InsertionError(f"SUMO did not insert vehicle {i} ({v.origin}->{v.destination}) at "
+                                     f"{v.entry_time_s:.1f} s of scenario {self.scenario.index}")
+
+    def _observe(self) -> None:
+        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
+        if not driving:
+            return
+        for i, (xy, speed, angle, lane, lane_pos) in zip(driving, self.session.read([self.ids[i] for i in driving])):
+            self.xy[i], self.speed[i], self.angle[i] = xy, speed, angle
+            self.route_pos[i] = self._lane_offsets[i][lane] + lane_pos
+            if self.depart_step[i] == self.step_count:
+                self.free_flow[i] = free_flow_steps(self.route_pos[i], speed, self.vehicle_routes[i], self.cfg)
+
+    def _collisions(self, events: StepEvents) -> tuple[tuple[int, int], ...]:
+        found: set[tuple[int, int]] = set()
+        for a, b in events.collisions:
+            if a in self._index and b in self._index:
+                found.add(tuple(sorted((self._index[a], self._index[b]))))
+                self.collision_sumo = True
+        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
+        v = self.cfg.vehicle
+        for i, j in candidate_pairs(driving, self.xy, v.length_m, v.width_m):
+            if rectangles_overlap((*self.xy[i], self.angle[i]), (*self.xy[j], self.angle[j]), v.length_m, v.width_m):
+                found.add((i, j))
+                self.collision_geometric = True
+        return tuple(sorted(found))
+
+    def _reward(self, pairs: tuple[tuple[int, int], ...]) -> float:
+        c = self.cfg
+        span = c.v_max_mps - c.v_min_mps
+        speed_term = sum((self.speed[i] - c.v_min_mps) / span for i, st in enumerate(self.status) if st == DRIVING)
+        newly = {k for pair in pairs for k in pair if not self.collided[k]}
+        for k in newly:
+            self.collided[k] = True
+        return c.reward_speed_weight * speed_term - c.reward_collision_penalty * len(newly)
+
+    def _terminated(self, pairs: tuple[tuple[int, int], ...]) -> bool:
+        return all(st == LEFT for st in self.status) or (self.cfg.end_on_collision and bool(pairs))
+
+    def _truncated(self) -> bool:
+        return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9
+
+    def observation(self) -> Observation:
+        rows = [(x, y, v, math.atan2(math.cos(math.radians(a)), math.sin(math.radians(a))), dx, dy, pos, a)
+                for (x, y), v, a, (dx, dy), pos in zip(self.xy, self.speed, self.angle, self.dest, self.route_pos)]
+        block = np.array(rows)
+        return Observation(round(self.step_count * self.cfg.dt_s, 9), block[:, :6], np.array(self.status, np.int8),
+                           block[:, 6], block[:, 7])
+
+    # ---- episode summary -----------------------------------------------------------------------
+    def delays_s(self) -> np.ndarray:
+        """Per vehicle: time to leave beyond a lone vehicle's from the same entry (NaN if it did not) [s]."""
+        exit_step, depart, free = (np.array(a) for a in (self.exit_step, self.depart_step, self.free_flow))
+        done = exit_step >= 0
+        return np.where(done, (exit_step - depart - free) * self.cfg.dt_s, np.nan)
+
+    def close(self) -> None:
+        self.session.clear()

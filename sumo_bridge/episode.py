@@ -1,0 +1,71 @@
+"""Run one scenario with one controller and summarise it: the loop every tool of the suite shares."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sumo_bridge.env import IntersectionEnv
+from sumo_bridge.scenarios import Scenario
+from sumo_bridge.types import DRIVING, LEFT, Controller, Observation
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """Observations o_0..o_T, the accelerations a_t commanded after o_t, and the rewards r_t that followed."""
+
+    scenario: Scenario
+    observations: tuple[Observation, ...]
+    actions_mps2: np.ndarray
+    """(T, n) commanded accelerations, clipped to the limit; the executed ones for SUMO's own rules."""
+    rewards: np.ndarray
+    """(T,) reward of each step."""
+    metrics: dict[str, float | int | bool]
+
+
+def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.ndarray:
+    """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]."""
+    speed = np.stack([o.state[:, 2] for o in observations])
+    status = np.stack([o.status for o in observations])
+    both = (status[:-1] == DRIVING) & (status[1:] == DRIVING)
+    return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
+
+
+def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario) -> EpisodeRecord:
+    """Play the scenario to its end (all left, a collision if the env ends there, or the time limit)."""
+    obs = env.reset(scenario, drive=controller.drives)
+    controller.reset(env.context)
+    observations, actions, rewards = [obs], [], []
+    lim = env.cfg.accel_limit_mps2
+    while True:
+        accel = np.clip(controller.act(obs), -lim, lim) if controller.drives else None
+        result = env.step(accel)
+        actions.append(accel if accel is not None else np.zeros(len(scenario.vehicles)))
+        rewards.append(result.reward)
+        obs = result.obs
+        observations.append(obs)
+        if result.terminated or result.truncated:
+            break
+    executed = executed_accels(tuple(observations), env.cfg.dt_s)
+    acts = np.asarray(actions) if controller.drives else executed
+    metrics = summarise(env, tuple(observations), np.asarray(rewards), executed)
+    return EpisodeRecord(scenario, tuple(observations), acts, np.asarray(rewards), metrics)
+
+
+def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
+              executed: np.ndarray) -> dict[str, float | int | bool]:
+    last = observations[-1]
+    all_left = bool(np.all(last.status == LEFT))
+    delays = env.delays_s()
+    return {
+        "length_s": round(last.time_s, 6),
+        "return": float(rewards.sum()),
+        "collision": bool(env.collision_sumo or env.collision_geometric),
+        "collision_sumo": bool(env.collision_sumo),
+        "collision_geometric": bool(env.collision_geometric),
+        "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
+        "vehicles_left": int(np.sum(last.status == LEFT)),
+        "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),
+        "steps": len(rewards),
+        "max_abs_accel_mps2": float(np.abs(executed).max()) if executed.size else 0.0,
+    }

@@ -1,0 +1,126 @@
+"""Seeded scenarios: who enters on which arm, when, and bound for which arm.
+
+Scenario `index` of seed `seed` in stream `stream` is always the same scenario: it is drawn from its
+own generator, `SeedSequence([stream tag, seed, index])`. The training and test streams have different
+tags, so their generators never coincide.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from networks import NETWORKS
+from sumo_bridge.errors import ConfigError
+
+MAX_VEHICLES = 12
+STREAM_TAGS: dict[str, int] = {"train": 0x7A41, "test": 0x7E57}
+"""Entropy word that keeps each stream's generators apart."""
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """How scenarios are drawn."""
+
+    n_vehicles: int = 5
+    """Vehicles per scenario (1..12)."""
+    entry_window_s: float = 5.0
+    """Entry times are drawn uniformly in [0, entry_window_s] [s] (before same-arm spacing)."""
+    min_headway_s: float = 2.0
+    """Least time between two entries on the same arm [s]."""
+    entry_speed_mps: float = 10.0
+    """Speed at which every vehicle enters at the start of its arm [m/s]."""
+    time_step_s: float = 0.1
+    """Entry times are multiples of this [s]; match the environment's step."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_vehicles <= MAX_VEHICLES:
+            raise ConfigError(f"vehicles must be between 1 and {MAX_VEHICLES}, got {self.n_vehicles}")
+        for name in ("entry_window_s", "min_headway_s", "entry_speed_mps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.time_step_s <= 0:
+            raise ConfigError(f"time_step_s must be > 0, got {self.time_step_s}")
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle of a scenario."""
+
+    entry_time_s: float
+    origin: str
+    destination: str
+    entry_speed_mps: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Vehicles sorted by entry time; the first enters at 0 s."""
+
+    network: str
+    vehicles: tuple[VehicleSpec, ...]
+    stream: str = "test"
+    seed: int = 0
+    index: int = 0
+
+
+def check_network(network: str) -> None:
+    if network not in NETWORKS:
+        raise ConfigError(f"unknown network '{network}' (known: {', '.join(sorted(NETWORKS))})")
+
+
+def entry_combinations(network: str, n_vehicles: int) -> list[tuple[str, ...]]:
+    """Every assignment of entry arms to n vehicles (4**5 = 1,024 for five on the 4-way)."""
+    check_network(network)
+    return list(itertools.product(NETWORKS[network].arms, repeat=n_vehicles))
+
+
+def scenario_rng(stream: str, seed: int, index: int) -> np.random.Generator:
+    """The generator of scenario `index` of `seed` in `stream` ('train' or 'test')."""
+    if stream not in STREAM_TAGS:
+        raise ConfigError(f"unknown scenario stream '{stream}' (known: {', '.join(STREAM_TAGS)})")
+    if seed < 0 or index < 0:
+        raise ConfigError(f"seed and index must be >= 0, got seed={seed}, index={index}")
+    return np.random.default_rng(np.random.SeedSequence([STREAM_TAGS[stream], seed, index]))
+
+
+def _entry_times(origins: tuple[str, ...], cfg: ScenarioConfig, rng: np.random.Generator) -> np.ndarray:
+    steps = np.round(rng.uniform(0.0, cfg.entry_window_s, size=len(origins)) / cfg.time_step_s)
+    headway = int(np.ceil(cfg.min_headway_s / cfg.time_step_s - 1e-9))
+    for arm in set(origins):
+        idx = [i for i, o in enumerate(origins) if o == arm]
+        idx.sort(key=lambda i: steps[i])
+        for prev, cur in zip(idx, idx[1:]):
+            steps[cur] = max(steps[cur], steps[prev] + headway)
+    return (steps - steps.min()) * cfg.time_step_s
+
+
+def sample_scenario(network: str, cfg: ScenarioConfig, rng: np.random.Generator,
+                    origins: tuple[str, ...] | None = None) -> Scenario:
+    """Draw one scenario; `origins` fixes the entry arms (one entry combination), else they are drawn."""
+    check_network(network)
+    arms = NETWORKS[network].arms
+    if origins is None:
+        origins = tuple(arms[k] for k in rng.integers(len(arms), size=cfg.n_vehicles))
+    elif len(origins) != cfg.n_vehicles or any(o not in arms for o in origins):
+        raise ConfigError(f"origins {origins} do not fit {cfg.n_vehicles} vehicles on {network}")
+    dests = tuple(str(rng.choice([a for a in arms if a != o])) for o in origins)
+    times = _entry_times(origins, cfg, rng)
+    order = np.lexsort((np.arange(len(times)), times))
+    vehicles = tuple(VehicleSpec(round(float(times[k]), 6), origins[k], dests[k], cfg.entry_speed_mps)
+                     for k in order)
+    return Scenario(network, vehicles)
+
+
+def make_scenario(network: str, cfg: ScenarioConfig, stream: str, seed: int, index: int,
+                  per_combination: bool = False) -> Scenario:
+    """Scenario `index` of `seed`; with `per_combination`, index i uses entry combination i mod 4**n."""
+    rng = scenario_rng(stream, seed, index)
+    origins = None
+    if per_combination:
+        arms = NETWORKS[network].arms
+        k = index % len(arms) ** cfg.n_vehicles
+        origins = tuple(arms[(k // len(arms) ** p) % len(arms)] for p in reversed(range(cfg.n_vehicles)))
+    s = sample_scenario(network, cfg, rng, origins)
+    return Scenario(s.network, s.vehicles, stream, seed, index)

@@ -1,0 +1,179 @@
+"""The libsumo simulation of this process: start it once, reuse it for every episode.
+
+libsumo runs one simulation per process, so parallel work means worker processes, each with one
+`SumoSession`. A session adds each episode's vehicles to the running simulation; loading a fresh
+simulation per episode measured twice as slow. Everything returned is plain data.
+"""
+from __future__ import annotations
+
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+from sumo_bridge.errors import SumoStartError
+from sumo_bridge.sumo_home import binary, export_sumo_home
+
+export_sumo_home()
+import libsumo  # noqa: E402  (SUMO_HOME must be set first)
+
+VEHICLE_TYPE = "intersect_car"
+
+
+@dataclass(frozen=True)
+class VehicleType:
+    """The one vehicle type of every scenario."""
+
+    length_m: float = 5.0
+    width_m: float = 1.8
+    min_gap_m: float = 2.5
+    """Gap SUMO's own driver model keeps to a leader [m]; not a collision threshold."""
+    max_speed_mps: float = 13.89
+    accel_mps2: float = 1.5
+    decel_mps2: float = 1.5
+    emergency_decel_mps2: float = 4.5
+    """Hardest braking SUMO's own driver model may use in an emergency [m/s^2]."""
+
+
+@dataclass(frozen=True)
+class StepEvents:
+    """What happened in one simulation step."""
+
+    departed: tuple[str, ...]
+    arrived: tuple[str, ...]
+    collisions: tuple[tuple[str, str], ...]
+
+
+Reading = tuple[tuple[float, float], float, float, str, float]
+"""One vehicle after a step: front-bumper (x, y) [m], speed [m/s], angle (degrees clockwise from north,
+the direction from back to front bumper), lane id, front-bumper position on that lane [m]."""
+
+
+def sumo_command(net_path: Path, dt_s: float, check_collisions: bool) -> list[str]:
+    cmd = [str(binary("sumo")), "-n", str(net_path), "--step-length", repr(dt_s),
+           "--no-step-log", "--no-warnings", "--duration-log.disable", "--seed", "0",
+           "--time-to-teleport", "-1",
+           # Vehicles enter exactly when and where the scenario says; safety is judged by the collision checks.
+           "--insertion-checks", "none", "--collision.action", "warn", "--collision.mingap-factor", "0"]
+    if check_collisions:
+        cmd += ["--collision.check-junctions", "true"]
+    return cmd
+
+
+def _preflight(cmd: list[str]) -> None:
+    """Load the net once in the `sumo` binary: libsumo crashes the whole process on a net it cannot read."""
+    done = subprocess.run([*cmd, "--end", "0"], capture_output=True, text=True)
+    if done.returncode != 0:
+        lines = [ln.strip() for ln in (done.stderr + done.stdout).splitlines() if ln.strip().startswith("Error")]
+        rc = done.returncode
+        detail = lines[0] if lines else (f"it crashed reading the net (signal {-rc})" if rc < 0 else f"exit status {rc}")
+        raise SumoStartError(f"SUMO could not start on {cmd[2]}: {detail}")
+
+
+def _start(cmd: list[str]) -> None:
+    """Start libsumo, or load the new net into the process's running simulation."""
+    _preflight(cmd)
+    try:
+        if libsumo.simulation.isLoaded():
+            libsumo.simulation.load(cmd[1:])
+        else:
+            libsumo.start(cmd)
+    except Exception as exc:  # libsumo raises its own exception types, not all of them exported
+        raise SumoStartError(f"SUMO could not start on {cmd[2]}: {exc}") from exc
+
+
+class SumoSession:
+    """The process's libsumo simulation on one net."""
+
+    def __init__(self, net_path: Path, dt_s: float, vtype: VehicleType = VehicleType(),
+                 check_collisions: bool = True) -> None:
+        if not Path(net_path).is_file():
+            raise SumoStartError(f"net file not found: {net_path}")
+        self.net_path = Path(net_path)
+        self.dt_s = dt_s
+        self.vtype = vtype
+        self._command = sumo_command(self.net_path, dt_s, check_collisions)
+        _start(self._command)
+        self._define_vehicle_type()
+        self._routes: dict[str, tuple[str, ...]] = {}
+
+    def _define_vehicle_type(self) -> None:
+        v, t = libsumo.vehicletype, self.vtype
+        v.copy("DEFAULT_VEHTYPE", VEHICLE_TYPE)
+        v.setLength(VEHICLE_TYPE, t.length_m)
+        v.setWidth(VEHICLE_TYPE, t.width_m)
+        v.setMinGap(VEHICLE_TYPE, t.min_gap_m)
+        v.setMaxSpeed(VEHICLE_TYPE, t.max_speed_mps)
+        v.setAccel(VEHICLE_TYPE, t.accel_mps2)
+        v.setDecel(VEHICLE_TYPE, t.decel_mps2)
+        v.setEmergencyDecel(VEHICLE_TYPE, t.emergency_decel_mps2)
+        v.setImperfection(VEHICLE_TYPE, 0.0)
+        v.setSpeedFactor(VEHICLE_TYPE, 1.0)
+        v.setSpeedDeviation(VEHICLE_TYPE, 0.0)
+
+    @property
+    def step_index(self) -> int:
+        """Steps simulated so far."""
+        return int(round(libsumo.simulation.getTime() / self.dt_s))
+
+    def add_route(self, route_id: str, edges: tuple[str, ...]) -> None:
+        if route_id not in self._routes:
+            libsumo.route.add(route_id, list(edges))
+            self._routes[route_id] = tuple(edges)
+
+    def add_vehicle(self, vehicle_id: str, route_id: str, depart_step: int, speed_mps: float) -> None:
+        """Schedule a vehicle to enter at the start of its route, back bumper on the lane's start."""
+        libsumo.vehicle.add(vehicle_id, route_id, typeID=VEHICLE_TYPE, depart=repr(depart_step * self.dt_s),
+                            departLane="first", departPos="base", departSpeed=repr(float(speed_mps)))
+
+    def take_control(self, vehicle_id: str) -> None:
+        """Hand the vehicle's speed to the caller: no SUMO safety checks, no lane changes."""
+        libsumo.vehicle.setSpeedMode(vehicle_id, 0)
+        libsumo.vehicle.setLaneChangeMode(vehicle_id, 0)
+
+    def set_speeds(self, vehicle_ids: list[str], speed_mps: list[float]) -> None:
+        """Speeds for the next step; each must be >= 0 (a negative one hands the vehicle back to SUMO)."""
+        for vid, v in zip(vehicle_ids, speed_mps):
+            libsumo.vehicle.setSpeed(vid, v)
+
+    def step(self) -> StepEvents:
+        libsumo.simulationStep()
+        sim = libsumo.simulation
+        return StepEvents(tuple(sim.getDepartedIDList()), tuple(sim.getArrivedIDList()),
+                          tuple((c.collider, c.victim) for c in sim.getCollisions()))
+
+    def read(self, vehicle_ids: list[str]) -> list[Reading]:
+        veh = libsumo.vehicle
+        return [(veh.getPosition(v), veh.getSpeed(v), veh.getAngle(v), veh.getLaneID(v), veh.getLanePosition(v))
+                for v in vehicle_ids]
+
+    def pending(self) -> tuple[str, ...]:
+        """Vehicles whose depart time has come but that SUMO has not inserted."""
+        return tuple(libsumo.simulation.getPendingVehicles())
+
+    def clear(self) -> None:
+        """Remove every vehicle, running or pending, so the next episode starts on an empty net."""
+        for vid in libsumo.vehicle.getIDList():
+            libsumo.vehicle.remove(vid)
+        libsumo.simulation.clearPending()
+        libsumo.simulationStep()
+
+    def reload(self) -> None:
+        """Reload the net: time 0, fresh random number generators and signals, no vehicles.
+
+        SUMO's own driver and junction models carry state across episodes that even `loadState`
+        keeps (measured: the same scenario repeated three times under right-before-left took
+        36.2 s, 36.1 s and 34.6 s), so an episode they drive starts from a fresh load.
+        Episodes driven from Python need only `clear`.
+        """
+        libsumo.simulation.load(self._command[1:])
+        self._define_vehicle_type()
+        for route_id, edges in self._routes.items():
+            libsumo.route.add(route_id, list(edges))
+
+    def run_free(self) -> int:
+        """Step until no vehicle is running or scheduled, with no per-step Python work; returns steps."""
+        steps = 0
+        while libsumo.simulation.getMinExpectedNumber() > 0:
+            libsumo.simulationStep()
+            steps += 1
+        return steps
