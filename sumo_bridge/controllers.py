@@ -19,7 +19,7 @@ class Uncoordinated:
         self._accel_mps2 = context.accel_limit_mps2
 
     def act(self, obs: Observation) -> np.ndarray:
-        return np.full(obs.status.shape, self._accel_mps2)
+        return np.full(len(obs.status_codes), self._accel_mps2)
 
 
 @dataclass

@@ -5,7 +5,6 @@ register departures and arrivals, observe, find collisions, compute the reward, 
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,7 +84,6 @@ class IntersectionEnv:
         self.routes: dict[str, RoutePath] = load_routes(path, cfg.network)
         for r in self.routes.values():
             self.session.add_route(r.route_id, r.edges)
-        self._episode = 0
 
     # ---- episode start -------------------------------------------------------------------------
     def reset(self, scenario: Scenario, drive: bool = True) -> Observation:
@@ -96,21 +94,24 @@ class IntersectionEnv:
             self.session.clear()
         else:
             self.session.reload()
-        self._episode += 1
         self.drive = drive
+        self.schedule(scenario)
         n = len(scenario.vehicles)
-        self.scenario = scenario
-        # Ids depend on the slot alone: SUMO breaks some ties by vehicle id, so results must not see history.
-        self.ids = [f"v{i:02d}" for i in range(n)]
-        self._index = {vid: i for i, vid in enumerate(self.ids)}
-        self.vehicle_routes = tuple(self.routes[route_id(v.origin, v.destination)] for v in scenario.vehicles)
-        self.entry_steps = np.array([round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles])
-        start = self.session.step_index
-        for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
-            self.session.add_vehicle(vid, route.route_id, start + int(k), v.entry_speed_mps)
         self._init_state(n)
         self.step_count = -1
         return self._advance().obs
+
+    def schedule(self, scenario: Scenario) -> None:
+        """Add the scenario's vehicles to the simulation, each at its entry step from now."""
+        self.scenario = scenario
+        # Ids depend on the slot alone: SUMO breaks some ties by vehicle id, so results must not see history.
+        self.ids = [f"v{i:02d}" for i in range(len(scenario.vehicles))]
+        self._index = {vid: i for i, vid in enumerate(self.ids)}
+        self.vehicle_routes = tuple(self.routes[route_id(v.origin, v.destination)] for v in scenario.vehicles)
+        self.entry_steps = [round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles]
+        start = self.session.step_index
+        for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
+            self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps)
 
     def _init_state(self, n: int) -> None:
         # Per-vehicle state lives in plain lists: for at most 12 vehicles a step costs far less in
@@ -119,9 +120,9 @@ class IntersectionEnv:
         self.status = [WAITING] * n
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
-        self.xy = [tuple(r.points_xy_m[0]) for r in routes]
+        self.xy = [tuple(r.points_xy_m[0].tolist()) for r in routes]
         self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
-        self.dest = [tuple(r.destination_xy_m) for r in routes]
+        self._dest = tuple(tuple(r.destination_xy_m.tolist()) for r in routes)
         self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
         self.depart_step = [-1] * n
         self.exit_step = [-1] * n
@@ -140,22 +141,24 @@ class IntersectionEnv:
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:
         """Advance one step; `accel_mps2` (n,) is required when driving and ignored otherwise."""
         if self.drive:
-            if accel_mps2 is None or np.shape(accel_mps2) != (len(self.speed),):
-                raise ValueError(f"need {len(self.speed)} accelerations, got {np.shape(accel_mps2)}")
-            self._apply(np.asarray(accel_mps2, dtype=float).tolist())
+            accel = accel_mps2.tolist() if isinstance(accel_mps2, np.ndarray) else accel_mps2
+            if accel is None or len(accel) != len(self.speed):
+                raise ValueError(f"need {len(self.speed)} accelerations, got {accel_mps2!r}")
+            self._apply([float(a) for a in accel])
         return self._advance()
 
-    def commanded_speed(self, speed_mps: float, accel_mps2: float) -> float:
-        """clip(v + clip(a) dt, 0, v_max) [m/s]; a NaN acceleration counts as 0."""
-        lim = self.cfg.accel_limit_mps2
-        a = 0.0 if accel_mps2 != accel_mps2 else min(max(accel_mps2, -lim), lim)
-        return min(max(speed_mps + a * self.cfg.dt_s, 0.0), self.cfg.v_max_mps)
-
     def _apply(self, accel_mps2: list[float]) -> None:
-        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
-        if driving:
-            speeds = [self.commanded_speed(self.speed[i], accel_mps2[i]) for i in driving]
-            self.session.set_speeds([self.ids[i] for i in driving], speeds)
+        lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
+        ids, speeds = [], []
+        for i, st in enumerate(self.status):
+            if st == DRIVING:
+                a = accel_mps2[i]
+                a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
+                v = self.speed[i] + a * dt
+                ids.append(self.ids[i])
+                speeds.append(vmax if v > vmax else (0.0 if v < 0.0 else v))
+        if ids:
+            self.session.set_speeds(ids, speeds)
 
     def _advance(self) -> StepResult:
         events = self.session.step()
@@ -172,7 +175,7 @@ class IntersectionEnv:
             if i is not None:
                 self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
                 self.route_pos[i] = self.vehicle_routes[i].length_m
-                self.xy[i] = self.dest[i]
+                self.xy[i] = self._dest[i]
         for vid in events.departed:
             i = self._index.get(vid)
             if i is not None:
@@ -225,11 +228,8 @@ class IntersectionEnv:
         return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9
 
     def observation(self) -> Observation:
-        rows = [(x, y, v, math.atan2(math.cos(math.radians(a)), math.sin(math.radians(a))), dx, dy, pos, a)
-                for (x, y), v, a, (dx, dy), pos in zip(self.xy, self.speed, self.angle, self.dest, self.route_pos)]
-        block = np.array(rows)
-        return Observation(round(self.step_count * self.cfg.dt_s, 9), block[:, :6], np.array(self.status, np.int8),
-                           block[:, 6], block[:, 7])
+        return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.xy), tuple(self.speed),
+                           tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status))
 
     # ---- episode summary -----------------------------------------------------------------------
     def delays_s(self) -> np.ndarray:

@@ -25,8 +25,8 @@ class EpisodeRecord:
 
 def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.ndarray:
     """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]."""
-    speed = np.stack([o.state[:, 2] for o in observations])
-    status = np.stack([o.status for o in observations])
+    speed = np.array([o.speed for o in observations], dtype=float)
+    status = np.array([o.status_codes for o in observations])
     both = (status[:-1] == DRIVING) & (status[1:] == DRIVING)
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
@@ -36,18 +36,18 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
     obs = env.reset(scenario, drive=controller.drives)
     controller.reset(env.context)
     observations, actions, rewards = [obs], [], []
-    lim = env.cfg.accel_limit_mps2
     while True:
-        accel = np.clip(controller.act(obs), -lim, lim) if controller.drives else None
+        accel = controller.act(obs) if controller.drives else None
         result = env.step(accel)
-        actions.append(accel if accel is not None else np.zeros(len(scenario.vehicles)))
+        actions.append(accel)
         rewards.append(result.reward)
         obs = result.obs
         observations.append(obs)
         if result.terminated or result.truncated:
             break
     executed = executed_accels(tuple(observations), env.cfg.dt_s)
-    acts = np.asarray(actions) if controller.drives else executed
+    lim = env.cfg.accel_limit_mps2
+    acts = np.clip(np.nan_to_num(np.asarray(actions, dtype=float)), -lim, lim) if controller.drives else executed
     metrics = summarise(env, tuple(observations), np.asarray(rewards), executed)
     return EpisodeRecord(scenario, tuple(observations), acts, np.asarray(rewards), metrics)
 
@@ -55,7 +55,7 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
 def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
               executed: np.ndarray) -> dict[str, float | int | bool]:
     last = observations[-1]
-    all_left = bool(np.all(last.status == LEFT))
+    all_left = all(st == LEFT for st in last.status_codes)
     delays = env.delays_s()
     return {
         "length_s": round(last.time_s, 6),
@@ -64,7 +64,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collision_sumo": bool(env.collision_sumo),
         "collision_geometric": bool(env.collision_geometric),
         "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
-        "vehicles_left": int(np.sum(last.status == LEFT)),
+        "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),
         "steps": len(rewards),
         "max_abs_accel_mps2": float(np.abs(executed).max()) if executed.size else 0.0,

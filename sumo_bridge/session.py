@@ -142,6 +142,7 @@ class SumoSession:
                           tuple((c.collider, c.victim) for c in sim.getCollisions()))
 
     def read(self, vehicle_ids: list[str]) -> list[Reading]:
+        """State of the given vehicles after the last step (plain getters: cheaper than subscriptions here)."""
         veh = libsumo.vehicle
         return [(veh.getPosition(v), veh.getSpeed(v), veh.getAngle(v), veh.getLaneID(v), veh.getLanePosition(v))
                 for v in vehicle_ids]
@@ -151,9 +152,16 @@ class SumoSession:
         return tuple(libsumo.simulation.getPendingVehicles())
 
     def clear(self) -> None:
-        """Remove every vehicle, running or pending, so the next episode starts on an empty net."""
+        """Remove every vehicle, running or not yet departed, so the next episode starts on an empty net."""
+        if libsumo.simulation.getMinExpectedNumber() == 0:
+            return
         for vid in libsumo.vehicle.getIDList():
             libsumo.vehicle.remove(vid)
+        for vid in libsumo.vehicle.getLoadedIDList():
+            try:
+                libsumo.vehicle.remove(vid)
+            except libsumo.TraCIException:  # already gone with the running ones
+                pass
         libsumo.simulation.clearPending()
         libsumo.simulationStep()
 

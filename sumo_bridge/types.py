@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -16,28 +17,50 @@ STATE_COLUMNS = ("x_m", "y_m", "speed_mps", "heading_rad", "x_dest_m", "y_dest_m
 """Per-vehicle state, the paper's (x, y, v, psi, x_dest, y_dest); heading counter-clockwise from east."""
 
 
-@dataclass(frozen=True)
 class Observation:
-    """Full state of an episode after a step; row i is vehicle i of the scenario.
+    """Full state of an episode after a step; vehicle i of the scenario is row i.
 
     A waiting vehicle's row holds its entry point and entry heading at speed 0; a vehicle that has left
     keeps the route's end point and final heading at speed 0. `status` tells them apart.
+    The step builds plain tuples; the numpy views are made only when first asked for, since most
+    steps of most controllers need only a few of them.
     """
 
-    time_s: float
-    """Episode time: 0 when the first vehicle enters [s]."""
-    state: np.ndarray
-    """(n, 6) per STATE_COLUMNS."""
-    status: np.ndarray
-    """(n,) WAITING, DRIVING or LEFT."""
-    route_pos_m: np.ndarray
-    """(n,) front bumper's distance along its route [m]."""
-    angle_deg: np.ndarray
-    """(n,) SUMO's angle, degrees clockwise from north."""
+    __slots__ = ("time_s", "xy", "speed", "angle", "dest", "route_pos", "status_codes", "__dict__")
 
-    @property
+    def __init__(self, time_s: float, xy: tuple, speed: tuple, angle: tuple, dest: tuple, route_pos: tuple,
+                 status_codes: tuple) -> None:
+        self.time_s = time_s
+        """Episode time: 0 when the first vehicle enters [s]."""
+        self.xy, self.speed, self.angle, self.dest = xy, speed, angle, dest
+        self.route_pos, self.status_codes = route_pos, status_codes
+
+    @cached_property
+    def state(self) -> np.ndarray:
+        """(n, 6) per STATE_COLUMNS."""
+        a = np.radians(np.asarray(self.angle, dtype=float))
+        heading = np.arctan2(np.cos(a), np.sin(a))
+        return np.column_stack([np.asarray(self.xy, dtype=float).reshape(-1, 2), self.speed, heading,
+                                np.asarray(self.dest, dtype=float).reshape(-1, 2)])
+
+    @cached_property
+    def status(self) -> np.ndarray:
+        """(n,) WAITING, DRIVING or LEFT."""
+        return np.array(self.status_codes, dtype=np.int8)
+
+    @cached_property
     def speed_mps(self) -> np.ndarray:
-        return self.state[:, 2]
+        return np.array(self.speed, dtype=float)
+
+    @cached_property
+    def route_pos_m(self) -> np.ndarray:
+        """(n,) front bumper's distance along its route [m]."""
+        return np.array(self.route_pos, dtype=float)
+
+    @cached_property
+    def angle_deg(self) -> np.ndarray:
+        """(n,) SUMO's angle, degrees clockwise from north."""
+        return np.array(self.angle, dtype=float)
 
 
 @dataclass(frozen=True)

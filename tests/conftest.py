@@ -1,0 +1,21 @@
+from __future__ import annotations
+
+import pytest
+
+from sumo_bridge.env import EnvConfig, IntersectionEnv
+
+_CACHE: dict[tuple, IntersectionEnv] = {}
+
+
+@pytest.fixture
+def make_env():
+    """An IntersectionEnv on this process's SUMO; libsumo holds one simulation, so only the latest is live."""
+
+    def make(network: str = "four_way", junction_type: str = "priority", **cfg) -> IntersectionEnv:
+        key = (network, junction_type, tuple(sorted(cfg.items())))
+        if key not in _CACHE:
+            _CACHE.clear()
+            _CACHE[key] = IntersectionEnv(EnvConfig(network=network, **cfg), junction_type)
+        return _CACHE[key]
+
+    return make

@@ -1,0 +1,88 @@
+"""The `intersect` command line, run as a user would, in fresh processes."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from experiments.simulate import EPISODE_COLUMNS, TRAJECTORY_COLUMNS
+
+pytestmark = pytest.mark.sumo
+
+
+def intersect(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.parametrize("controller", ["uncoordinated", "sumo-right-before-left"])
+def test_same_seed_gives_identical_csvs_whatever_the_workers(tmp_path, controller):
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        done = intersect("simulate", "--controller", controller, "--scenarios", "12", "--seed", "4",
+                         "--trajectories", "--workers", str(workers), "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        outs.append(out)
+    for name in ("episodes.csv", "trajectories.csv"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes()
+    episodes = pd.read_csv(outs[0] / "episodes.csv")
+    assert list(episodes.columns) == list(EPISODE_COLUMNS) and len(episodes) == 12
+    assert list(episodes["scenario"]) == list(range(12))
+    traj = pd.read_csv(outs[0] / "trajectories.csv")
+    assert list(traj.columns) == list(TRAJECTORY_COLUMNS)
+    assert set(traj["scenario"]) == set(range(12)) and traj["speed_mps"].between(0, 13.89).all()
+
+
+def test_scenario_i_is_the_same_for_every_controller(tmp_path):
+    lengths = {}
+    for controller in ("uncoordinated", "sumo-priority"):
+        out = tmp_path / controller
+        done = intersect("simulate", "--controller", controller, "--scenarios", "3", "--workers", "1",
+                         "--trajectories", "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        traj = pd.read_csv(out / "trajectories.csv")
+        first = traj.sort_values("time_s").groupby(["scenario", "vehicle"]).first()
+        lengths[controller] = first[["route", "time_s"]]
+    pd.testing.assert_frame_equal(lengths["uncoordinated"], lengths["sumo-priority"])
+
+
+def _bad_net(tmp_path):
+    path = tmp_path / "broken.net.xml"
+    path.write_text("<net><edge id='x'")
+    return str(path)
+
+
+def _file_in_the_way(tmp_path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a folder")
+    return str(blocker / "out")
+
+
+ERROR_CASES = {
+    "unknown network": (["--network", "five_way"], "unknown network 'five_way'"),
+    "unknown controller": (["--controller", "telepathy"], "unknown controller 'telepathy'"),
+    "too few vehicles": (["--vehicles", "0"], "vehicles must be between 1 and 12"),
+    "too many vehicles": (["--vehicles", "13"], "vehicles must be between 1 and 12"),
+    "missing net file": (["--net-file", "/nonexistent/four_way.net.xml"], "net file not found"),
+    "sumo cannot start": (["--net-file", _bad_net], "SUMO could not start"),
+    "unwritable out dir": (["--out", _file_in_the_way], "cannot create output folder"),
+    "bad option value": (["--scenarios", "many"], "invalid int value"),
+}
+
+
+@pytest.mark.parametrize("case", list(ERROR_CASES))
+def test_user_errors_are_one_line_and_leave_no_output(tmp_path, case):
+    extra, message = ERROR_CASES[case]
+    extra = [e(tmp_path) if callable(e) else e for e in extra]
+    args = {"--controller": "uncoordinated", "--scenarios": "3", "--out": str(tmp_path / "out")}
+    for key, value in zip(extra[::2], extra[1::2]):
+        args[key] = value
+    done = intersect("simulate", "--no-progress", *[x for kv in args.items() for x in kv])
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("intersect: error:") and message in lines[0], done.stderr
+    assert "Traceback" not in done.stderr
+    assert not list(tmp_path.rglob("episodes.csv")) and not list(tmp_path.rglob("*.tmp"))

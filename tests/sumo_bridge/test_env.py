@@ -1,0 +1,51 @@
+"""Reward, metrics and episode ends, against real SUMO."""
+from __future__ import annotations
+
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from sumo_bridge.controllers import Uncoordinated
+from sumo_bridge.episode import run_episode
+from sumo_bridge.gym_env import IntersectionGymEnv
+from sumo_bridge.scenarios import Scenario, VehicleSpec
+from sumo_bridge.types import DRIVING
+
+pytestmark = pytest.mark.sumo
+
+
+def test_lone_vehicle_return_is_the_speed_reward_and_it_has_no_delay(make_env):
+    env = make_env()
+    rec = run_episode(env, Uncoordinated(), Scenario("four_way", (VehicleSpec(0.0, "E", "N", 10.0),)))
+    speeds = [o.speed_mps[0] for o in rec.observations[1:] if o.status[0] == DRIVING]
+    assert rec.metrics["return"] == pytest.approx(sum(speeds) / 13.89)
+    assert rec.metrics["mean_delay_s"] == 0.0
+    assert rec.metrics["length_s"] == pytest.approx(0.1 * len(rec.rewards))
+    assert not rec.metrics["collision"] and not rec.metrics["stuck"]
+
+
+def test_collision_penalty_is_charged_once_per_vehicle_when_the_episode_goes_on(make_env):
+    env = make_env(end_on_collision=False)
+    scenario = Scenario("four_way", (VehicleSpec(0.0, "N", "S", 10.0), VehicleSpec(0.0, "W", "E", 10.0)))
+    rec = run_episode(env, Uncoordinated(), scenario)
+    speed_part = sum(o.speed_mps[o.status == DRIVING].sum() / 13.89 for o in rec.observations[1:])
+    assert rec.metrics["collision"] and rec.metrics["vehicles_left"] == 2
+    assert rec.metrics["return"] == pytest.approx(speed_part - 2 * 100.0)
+
+
+def test_time_limit_truncates_and_marks_stuck(make_env):
+    env = make_env(max_episode_s=3.0)
+    rec = run_episode(env, Uncoordinated(), Scenario("four_way", (VehicleSpec(0.0, "N", "S", 10.0),)))
+    assert rec.metrics["stuck"] and rec.metrics["length_s"] == pytest.approx(3.0)
+
+
+def test_gymnasium_env_passes_the_checker_and_plays_an_episode():
+    env = IntersectionGymEnv()
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=5)
+    assert obs.shape == (5, 7)
+    done, steps = False, 0
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        done, steps = terminated or truncated, steps + 1
+    assert steps > 10
+    env.close()

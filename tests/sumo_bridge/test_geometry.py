@@ -1,0 +1,41 @@
+from __future__ import annotations
+
+import numpy as np
+
+from sumo_bridge.geometry import (candidate_pairs, footprint_corners, overlapping_pairs, rectangle_distance,
+                                  rectangles_overlap)
+
+L, W = 5.0, 1.8
+
+
+def test_corners_follow_sumo_conventions():
+    # Heading east (90 deg clockwise from north): the body extends west of the front bumper.
+    c = footprint_corners(np.array([[10.0, 0.0]]), np.array([90.0]), L, W)[0]
+    assert np.allclose(sorted(c[:, 0]), [5.0, 5.0, 10.0, 10.0])
+    assert np.allclose(sorted(c[:, 1]), [-0.9, -0.9, 0.9, 0.9])
+
+
+def test_crossing_rectangles_overlap_and_separated_do_not():
+    crossing = footprint_corners(np.array([[0.0, 2.0], [2.0, 0.0]]), np.array([0.0, 90.0]), L, W)
+    assert overlapping_pairs(crossing) == [(0, 1)]
+    apart = footprint_corners(np.array([[0.0, 0.0], [0.0, 20.0]]), np.array([0.0, 0.0]), L, W)
+    assert overlapping_pairs(apart) == []
+
+
+def test_parallel_distance_is_the_gap():
+    a, b = footprint_corners(np.array([[0.0, 0.0], [2.8, 0.0]]), np.array([0.0, 0.0]), L, W)
+    assert abs(rectangle_distance(a, b) - 1.0) < 1e-9
+    c = footprint_corners(np.array([[1.0, 0.0]]), np.array([0.0]), L, W)[0]
+    assert rectangle_distance(a, c) == 0.0
+
+
+def test_plain_python_test_agrees_with_numpy_and_prefilter_misses_nothing():
+    rng = np.random.default_rng(3)
+    for _ in range(3000):
+        front = rng.uniform(-8, 8, size=(2, 2))
+        angle = rng.uniform(0, 360, size=2)
+        numpy_hit = bool(overlapping_pairs(footprint_corners(front, angle, L, W)))
+        py_hit = rectangles_overlap((*front[0], angle[0]), (*front[1], angle[1]), L, W)
+        assert numpy_hit == py_hit
+        if numpy_hit:
+            assert candidate_pairs([0, 1], [tuple(front[0]), tuple(front[1])], L, W) == [(0, 1)]
