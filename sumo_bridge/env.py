@@ -118,6 +118,10 @@ class IntersectionEnv:
         # Python arithmetic than in numpy calls, and the step is the hot path of every tool.
         routes = self.vehicle_routes
         self.status = [WAITING] * n
+        self.driving: list[int] = []
+        """Indices of the vehicles in the network, ascending."""
+        self._left = 0
+        self._next_check_step = 0
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
         self.xy = [tuple(r.points_xy_m[0].tolist()) for r in routes]
@@ -150,13 +154,12 @@ class IntersectionEnv:
     def _apply(self, accel_mps2: list[float]) -> None:
         lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
         ids, speeds = [], []
-        for i, st in enumerate(self.status):
-            if st == DRIVING:
-                a = accel_mps2[i]
-                a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
-                v = self.speed[i] + a * dt
-                ids.append(self.ids[i])
-                speeds.append(vmax if v > vmax else (0.0 if v < 0.0 else v))
+        for i in self.driving:
+            a = accel_mps2[i]
+            a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
+            v = self.speed[i] + a * dt
+            ids.append(self.ids[i])
+            speeds.append(vmax if v > vmax else (0.0 if v < 0.0 else v))
         if ids:
             self.session.set_speeds(ids, speeds)
 
@@ -176,12 +179,21 @@ class IntersectionEnv:
                 self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
                 self.route_pos[i] = self.vehicle_routes[i].length_m
                 self.xy[i] = self._dest[i]
+                self.driving.remove(i)
+                self._left += 1
         for vid in events.departed:
             i = self._index.get(vid)
             if i is not None:
                 self.status[i], self.depart_step[i] = DRIVING, self.step_count
+                self.driving.append(i)
                 if self.drive:
                     self.session.take_control(vid)
+        if events.departed or events.arrived:
+            self.driving.sort()
+        if self.step_count < self._next_check_step:
+            return
+        waiting = [self.entry_steps[i] for i, st in enumerate(self.status) if st == WAITING]
+        self._next_check_step = min(waiting, default=1 << 62)
         for i, st in enumerate(self.status):
             if st == WAITING and self.entry_steps[i] <= self.step_count:
                 v = self.scenario.vehicles[i]
@@ -189,7 +201,7 @@ class IntersectionEnv:
                                      f"{v.entry_time_s:.1f} s of scenario {self.scenario.index}")
 
     def _observe(self) -> None:
-        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
+        driving = self.driving
         if not driving:
             return
         for i, (xy, speed, angle, lane, lane_pos) in zip(driving, self.session.read([self.ids[i] for i in driving])):
@@ -204,9 +216,8 @@ class IntersectionEnv:
             if a in self._index and b in self._index:
                 found.add(tuple(sorted((self._index[a], self._index[b]))))
                 self.collision_sumo = True
-        driving = [i for i, st in enumerate(self.status) if st == DRIVING]
         v = self.cfg.vehicle
-        for i, j in candidate_pairs(driving, self.xy, v.length_m, v.width_m):
+        for i, j in candidate_pairs(self.driving, self.xy, v.length_m, v.width_m):
             if rectangles_overlap((*self.xy[i], self.angle[i]), (*self.xy[j], self.angle[j]), v.length_m, v.width_m):
                 found.add((i, j))
                 self.collision_geometric = True
@@ -215,14 +226,14 @@ class IntersectionEnv:
     def _reward(self, pairs: tuple[tuple[int, int], ...]) -> float:
         c = self.cfg
         span = c.v_max_mps - c.v_min_mps
-        speed_term = sum((self.speed[i] - c.v_min_mps) / span for i, st in enumerate(self.status) if st == DRIVING)
+        speed_term = sum((self.speed[i] - c.v_min_mps) / span for i in self.driving)
         newly = {k for pair in pairs for k in pair if not self.collided[k]}
         for k in newly:
             self.collided[k] = True
         return c.reward_speed_weight * speed_term - c.reward_collision_penalty * len(newly)
 
     def _terminated(self, pairs: tuple[tuple[int, int], ...]) -> bool:
-        return all(st == LEFT for st in self.status) or (self.cfg.end_on_collision and bool(pairs))
+        return self._left == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
 
     def _truncated(self) -> bool:
         return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9

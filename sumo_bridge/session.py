@@ -151,17 +151,19 @@ class SumoSession:
         """Vehicles whose depart time has come but that SUMO has not inserted."""
         return tuple(libsumo.simulation.getPendingVehicles())
 
+    def remove(self, vehicle_id: str) -> None:
+        """Take a vehicle out of the simulation, whether it is driving or still waiting to depart."""
+        try:
+            libsumo.vehicle.remove(vehicle_id)
+        except libsumo.TraCIException:  # it has already left
+            pass
+
     def clear(self) -> None:
         """Remove every vehicle, running or not yet departed, so the next episode starts on an empty net."""
         if libsumo.simulation.getMinExpectedNumber() == 0:
             return
-        for vid in libsumo.vehicle.getIDList():
-            libsumo.vehicle.remove(vid)
-        for vid in libsumo.vehicle.getLoadedIDList():
-            try:
-                libsumo.vehicle.remove(vid)
-            except libsumo.TraCIException:  # already gone with the running ones
-                pass
+        for vid in sorted(set(libsumo.vehicle.getIDList()) | set(libsumo.vehicle.getLoadedIDList())):
+            self.remove(vid)
         libsumo.simulation.clearPending()
         libsumo.simulationStep()
 
