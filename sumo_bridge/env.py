@@ -247,7 +247,7 @@ class IntersectionEnv:
         """Per vehicle: time to leave beyond a lone vehicle's from the same entry (NaN if it did not) [s]."""
         exit_step, depart, free = (np.array(a) for a in (self.exit_step, self.depart_step, self.free_flow))
         done = exit_step >= 0
-        return np.where(done, (exit_step - depart - free) * self.cfg.dt_s, np.nan)
+        return np.where(done, np.round((exit_step - depart - free) * self.cfg.dt_s, 6), np.nan)
 
     def close(self) -> None:
         self.session.clear()
