@@ -39,15 +39,23 @@ def free(env: IntersectionEnv, scenarios: list) -> tuple[float, int]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--rounds", type=int, default=10, help="the two sides alternate in this many rounds")
     args = p.parse_args()
-    cfg = EnvConfig(end_on_collision=False)
-    env = IntersectionEnv(cfg)
+    env = IntersectionEnv(EnvConfig(end_on_collision=False))
     scenarios = [make_scenario("four_way", ScenarioConfig(), "test", 0, i) for i in range(args.episodes)]
     controlled(env, scenarios[:50])  # warm-up
-    t_ctrl, n_ctrl = controlled(env, scenarios)
-    t_free, n_free = free(env, scenarios)
+    # Alternating rounds: a change in machine load during the run hits both sides alike.
+    totals = {"controlled": [0.0, 0], "free": [0.0, 0]}
+    size = max(1, len(scenarios) // args.rounds)
+    for k in range(0, len(scenarios), size):
+        part = scenarios[k:k + size]
+        for name, fn in (("controlled", controlled), ("free", free)):
+            t, n = fn(env, part)
+            totals[name][0] += t
+            totals[name][1] += n
+    (t_ctrl, n_ctrl), (t_free, n_free) = totals["controlled"], totals["free"]
     eps_ctrl, eps_free = len(scenarios) / t_ctrl, len(scenarios) / t_free
-    print(f"episodes: {len(scenarios)} (5 vehicles, four_way)")
+    print(f"episodes: {len(scenarios)} (5 vehicles, four_way), {args.rounds} alternating rounds, one core")
     print(f"controlled (uncoordinated): {eps_ctrl:8.1f} episodes/s  {n_ctrl / t_ctrl:9.0f} steps/s")
     print(f"SUMO alone (no control):    {eps_free:8.1f} episodes/s  {n_free / t_free:9.0f} steps/s")
     print(f"ratio episodes/s: {eps_ctrl / eps_free:.2f}   ratio steps/s: {(n_ctrl / t_ctrl) / (n_free / t_free):.2f}")

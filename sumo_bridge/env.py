@@ -5,8 +5,10 @@ register departures and arrivals, observe, find collisions, compute the reward, 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -15,7 +17,7 @@ from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
 from sumo_bridge.scenarios import Scenario, check_network
-from sumo_bridge.session import StepEvents, SumoSession, VehicleType
+from sumo_bridge.session import SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
 
@@ -50,8 +52,7 @@ class EnvConfig:
             raise ConfigError(f"accel_limit_mps2 must be > 0, got {self.accel_limit_mps2}")
 
 
-@dataclass(frozen=True)
-class StepResult:
+class StepResult(NamedTuple):  # a NamedTuple: built every step, and cheaper than a frozen dataclass
     obs: Observation
     reward: float
     terminated: bool
@@ -122,12 +123,16 @@ class IntersectionEnv:
         """Indices of the vehicles in the network, ascending."""
         self._left = 0
         self._next_check_step = 0
+        self._geometry_due = 0
+        self._top_speed_mps = max(self.cfg.v_max_mps, self.cfg.vehicle.max_speed_mps)
+        """First step at which two footprints could touch; a departure makes it now."""
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
         self.xy = [tuple(r.points_xy_m[0].tolist()) for r in routes]
         self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
         self._dest = tuple(tuple(r.destination_xy_m.tolist()) for r in routes)
         self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
+        self._odometer_offset = [0.0] * n
         self.depart_step = [-1] * n
         self.exit_step = [-1] * n
         self.free_flow = [0] * n
@@ -148,7 +153,7 @@ class IntersectionEnv:
             accel = accel_mps2.tolist() if isinstance(accel_mps2, np.ndarray) else accel_mps2
             if accel is None or len(accel) != len(self.speed):
                 raise ValueError(f"need {len(self.speed)} accelerations, got {accel_mps2!r}")
-            self._apply([float(a) for a in accel])
+            self._apply(accel)
         return self._advance()
 
     def _apply(self, accel_mps2: list[float]) -> None:
@@ -164,16 +169,19 @@ class IntersectionEnv:
             self.session.set_speeds(ids, speeds)
 
     def _advance(self) -> StepResult:
-        events = self.session.step()
+        departed, arrived, collisions = self.session.step()
         self.step_count += 1
-        self._register(events)
+        if departed or arrived:
+            self._register(departed, arrived)
+        if self.step_count >= self._next_check_step:
+            self._check_insertions()
         self._observe()
-        pairs = self._collisions(events)
-        reward = self._reward(pairs)
-        return StepResult(self.observation(), reward, self._terminated(pairs), self._truncated(), pairs)
+        pairs = self._collisions(collisions)
+        terminated = self._left == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
+        return StepResult(self.observation(), self._reward(pairs), terminated, self._truncated(), pairs)
 
-    def _register(self, events: StepEvents) -> None:
-        for vid in events.arrived:
+    def _register(self, departed: tuple[str, ...], arrived: tuple[str, ...]) -> None:
+        for vid in arrived:
             i = self._index.get(vid)
             if i is not None:
                 self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
@@ -181,17 +189,22 @@ class IntersectionEnv:
                 self.xy[i] = self._dest[i]
                 self.driving.remove(i)
                 self._left += 1
-        for vid in events.departed:
+        for vid in departed:
             i = self._index.get(vid)
             if i is not None:
                 self.status[i], self.depart_step[i] = DRIVING, self.step_count
                 self.driving.append(i)
+                self._geometry_due = self.step_count
+                lane, lane_pos = self.session.lane_position(vid)
+                # Odometer plus this offset is the route position (checked exact to 1e-13 m).
+                self._odometer_offset[i] = self._lane_offsets[i][lane] + lane_pos
+                self.free_flow[i] = free_flow_steps(self._odometer_offset[i], self.scenario.vehicles[i].entry_speed_mps,
+                                                    self.vehicle_routes[i], self.cfg)
                 if self.drive:
                     self.session.take_control(vid)
-        if events.departed or events.arrived:
-            self.driving.sort()
-        if self.step_count < self._next_check_step:
-            return
+        self.driving.sort()
+
+    def _check_insertions(self) -> None:
         waiting = [self.entry_steps[i] for i, st in enumerate(self.status) if st == WAITING]
         self._next_check_step = min(waiting, default=1 << 62)
         for i, st in enumerate(self.status):
@@ -204,36 +217,47 @@ class IntersectionEnv:
         driving = self.driving
         if not driving:
             return
-        for i, (xy, speed, angle, lane, lane_pos) in zip(driving, self.session.read([self.ids[i] for i in driving])):
-            self.xy[i], self.speed[i], self.angle[i] = xy, speed, angle
-            self.route_pos[i] = self._lane_offsets[i][lane] + lane_pos
-            if self.depart_step[i] == self.step_count:
-                self.free_flow[i] = free_flow_steps(self.route_pos[i], speed, self.vehicle_routes[i], self.cfg)
+        ids, xy, speed, angle, route_pos, offset = (self.ids, self.xy, self.speed, self.angle, self.route_pos,
+                                                    self._odometer_offset)
+        for i, (p, v, a, odo) in zip(driving, self.session.read([ids[i] for i in driving])):
+            xy[i], speed[i], angle[i], route_pos[i] = p, v, a, offset[i] + odo
 
-    def _collisions(self, events: StepEvents) -> tuple[tuple[int, int], ...]:
+    def _collisions(self, sumo_pairs: tuple[tuple[str, str], ...]) -> tuple[tuple[int, int], ...]:
         found: set[tuple[int, int]] = set()
-        for a, b in events.collisions:
+        for a, b in sumo_pairs:
             if a in self._index and b in self._index:
                 found.add(tuple(sorted((self._index[a], self._index[b]))))
                 self.collision_sumo = True
+        if self.step_count >= self._geometry_due:
+            self._geometric_collisions(found)
+        return tuple(sorted(found)) if found else ()
+
+    def _geometric_collisions(self, found: set[tuple[int, int]]) -> None:
         v = self.cfg.vehicle
-        for i, j in candidate_pairs(self.driving, self.xy, v.length_m, v.width_m):
+        pairs, slack_m = candidate_pairs(self.driving, self.xy, v.length_m, v.width_m)
+        # Two fronts close in by at most 2 v_max dt a step, so the pairs now out of reach stay so for
+        # this many steps; a pair within reach is looked at again next step.
+        if pairs:
+            self._geometry_due = self.step_count + 1
+        elif slack_m == math.inf:
+            self._geometry_due = 1 << 62
+        else:
+            self._geometry_due = self.step_count + int(slack_m / (2 * self._top_speed_mps * self.cfg.dt_s))
+        for i, j in pairs:
             if rectangles_overlap((*self.xy[i], self.angle[i]), (*self.xy[j], self.angle[j]), v.length_m, v.width_m):
                 found.add((i, j))
                 self.collision_geometric = True
-        return tuple(sorted(found))
 
     def _reward(self, pairs: tuple[tuple[int, int], ...]) -> float:
         c = self.cfg
-        span = c.v_max_mps - c.v_min_mps
-        speed_term = sum((self.speed[i] - c.v_min_mps) / span for i in self.driving)
+        speed, v_min = self.speed, c.v_min_mps
+        speed_term = sum([speed[i] - v_min for i in self.driving]) / (c.v_max_mps - v_min)
+        if not pairs:
+            return c.reward_speed_weight * speed_term
         newly = {k for pair in pairs for k in pair if not self.collided[k]}
         for k in newly:
             self.collided[k] = True
         return c.reward_speed_weight * speed_term - c.reward_collision_penalty * len(newly)
-
-    def _terminated(self, pairs: tuple[tuple[int, int], ...]) -> bool:
-        return self._left == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
 
     def _truncated(self) -> bool:
         return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9

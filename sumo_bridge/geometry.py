@@ -78,21 +78,27 @@ def rectangle_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def candidate_pairs(indices: list[int], front_xy_m: list[tuple[float, float]], length_m: float,
-                    width_m: float) -> list[tuple[int, int]]:
-    """Pairs of `indices` whose front bumpers are close enough for their rectangles to touch.
+                    width_m: float) -> tuple[list[tuple[int, int]], float]:
+    """Pairs of `indices` whose front bumpers are close enough for their rectangles to touch, and the
+    smallest amount by which any other pair's distance exceeds that reach [m] (inf if none).
 
     Every point of a rectangle lies within hypot(length, width/2) of its front bumper, so fronts further
     apart than twice that cannot overlap. Pure Python: cheaper than numpy for a dozen vehicles.
     """
-    reach_sq = 4.0 * (length_m ** 2 + (width_m / 2) ** 2)
-    out = []
-    for a, i in enumerate(indices):
-        xi, yi = front_xy_m[i]
-        for j in indices[a + 1:]:
-            xj, yj = front_xy_m[j]
-            if (xi - xj) ** 2 + (yi - yj) ** 2 <= reach_sq:
-                out.append((i, j))
-    return out
+    reach = 2.0 * math.sqrt(length_m * length_m + width_m * width_m / 4)
+    reach_sq = reach * reach
+    pts = [front_xy_m[i] for i in indices]
+    out, nearest_sq = [], math.inf
+    for a in range(len(pts) - 1):
+        xi, yi = pts[a]
+        for b in range(a + 1, len(pts)):
+            dx, dy = xi - pts[b][0], yi - pts[b][1]
+            d_sq = dx * dx + dy * dy
+            if d_sq <= reach_sq:
+                out.append((indices[a], indices[b]))
+            elif d_sq < nearest_sq:
+                nearest_sq = d_sq
+    return out, (math.sqrt(nearest_sq) - reach if nearest_sq < math.inf else math.inf)
 
 
 def _corners_py(x: float, y: float, angle_deg: float, length_m: float, width_m: float) -> list[tuple[float, float]]:

@@ -16,7 +16,17 @@ from sumo_bridge.sumo_home import binary, export_sumo_home
 export_sumo_home()
 import libsumo  # noqa: E402  (SUMO_HOME must be set first)
 
+from libsumo import _libsumo  # noqa: E402
+
 VEHICLE_TYPE = "intersect_car"
+
+# The per-step getters and setters, bound to libsumo's compiled module: its Python wrappers add a
+# function frame per call, which for 5 vehicles x 5 calls a step was a sixth of the step's cost.
+_get_position, _get_speed = _libsumo.vehicle_getPosition, _libsumo.vehicle_getSpeed
+_get_angle, _get_distance = _libsumo.vehicle_getAngle, _libsumo.vehicle_getDistance
+_set_speed = _libsumo.vehicle_setSpeed
+_departed, _arrived = _libsumo.simulation_getDepartedIDList, _libsumo.simulation_getArrivedIDList
+_collisions = _libsumo.simulation_getCollisions
 
 
 @dataclass(frozen=True)
@@ -34,18 +44,12 @@ class VehicleType:
     """Hardest braking SUMO's own driver model may use in an emergency [m/s^2]."""
 
 
-@dataclass(frozen=True)
-class StepEvents:
-    """What happened in one simulation step."""
+StepEvents = tuple[tuple[str, ...], tuple[str, ...], tuple[tuple[str, str], ...]]
+"""What one step did: ids that departed, ids that arrived, (collider, victim) pairs."""
 
-    departed: tuple[str, ...]
-    arrived: tuple[str, ...]
-    collisions: tuple[tuple[str, str], ...]
-
-
-Reading = tuple[tuple[float, float], float, float, str, float]
+Reading = tuple[tuple[float, float], float, float, float]
 """One vehicle after a step: front-bumper (x, y) [m], speed [m/s], angle (degrees clockwise from north,
-the direction from back to front bumper), lane id, front-bumper position on that lane [m]."""
+the direction from back to front bumper), odometer (distance driven since insertion) [m]."""
 
 
 def sumo_command(net_path: Path, dt_s: float, check_collisions: bool) -> list[str]:
@@ -133,19 +137,21 @@ class SumoSession:
     def set_speeds(self, vehicle_ids: list[str], speed_mps: list[float]) -> None:
         """Speeds for the next step; each must be >= 0 (a negative one hands the vehicle back to SUMO)."""
         for vid, v in zip(vehicle_ids, speed_mps):
-            libsumo.vehicle.setSpeed(vid, v)
+            _set_speed(vid, v)
 
     def step(self) -> StepEvents:
         libsumo.simulationStep()
-        sim = libsumo.simulation
-        return StepEvents(tuple(sim.getDepartedIDList()), tuple(sim.getArrivedIDList()),
-                          tuple((c.collider, c.victim) for c in sim.getCollisions()))
+        collisions = _collisions()
+        return (_departed(), _arrived(), tuple((c.collider, c.victim) for c in collisions) if collisions else ())
 
     def read(self, vehicle_ids: list[str]) -> list[Reading]:
         """State of the given vehicles after the last step (plain getters: cheaper than subscriptions here)."""
-        veh = libsumo.vehicle
-        return [(veh.getPosition(v), veh.getSpeed(v), veh.getAngle(v), veh.getLaneID(v), veh.getLanePosition(v))
-                for v in vehicle_ids]
+        pos, speed, angle, odo = _get_position, _get_speed, _get_angle, _get_distance
+        return [(pos(v, False), speed(v), angle(v), odo(v)) for v in vehicle_ids]
+
+    def lane_position(self, vehicle_id: str) -> tuple[str, float]:
+        """Lane id and front-bumper position on it [m]."""
+        return libsumo.vehicle.getLaneID(vehicle_id), libsumo.vehicle.getLanePosition(vehicle_id)
 
     def pending(self) -> tuple[str, ...]:
         """Vehicles whose depart time has come but that SUMO has not inserted."""

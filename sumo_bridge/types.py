@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -23,10 +22,10 @@ class Observation:
     A waiting vehicle's row holds its entry point and entry heading at speed 0; a vehicle that has left
     keeps the route's end point and final heading at speed 0. `status` tells them apart.
     The step builds plain tuples; the numpy views are made only when first asked for, since most
-    steps of most controllers need only a few of them.
+    steps of most controllers need only a few of them. Slots only: one is made every step.
     """
 
-    __slots__ = ("time_s", "xy", "speed", "angle", "dest", "route_pos", "status_codes", "__dict__")
+    __slots__ = ("time_s", "xy", "speed", "angle", "dest", "route_pos", "status_codes", "_arrays")
 
     def __init__(self, time_s: float, xy: tuple, speed: tuple, angle: tuple, dest: tuple, route_pos: tuple,
                  status_codes: tuple) -> None:
@@ -34,33 +33,44 @@ class Observation:
         """Episode time: 0 when the first vehicle enters [s]."""
         self.xy, self.speed, self.angle, self.dest = xy, speed, angle, dest
         self.route_pos, self.status_codes = route_pos, status_codes
+        self._arrays: dict[str, np.ndarray] | None = None
 
-    @cached_property
-    def state(self) -> np.ndarray:
-        """(n, 6) per STATE_COLUMNS."""
+    def _cached(self, name: str, make) -> np.ndarray:
+        if self._arrays is None:
+            self._arrays = {}
+        if name not in self._arrays:
+            self._arrays[name] = make()
+        return self._arrays[name]
+
+    def _make_state(self) -> np.ndarray:
         a = np.radians(np.asarray(self.angle, dtype=float))
         heading = np.arctan2(np.cos(a), np.sin(a))
         return np.column_stack([np.asarray(self.xy, dtype=float).reshape(-1, 2), self.speed, heading,
                                 np.asarray(self.dest, dtype=float).reshape(-1, 2)])
 
-    @cached_property
+    @property
+    def state(self) -> np.ndarray:
+        """(n, 6) per STATE_COLUMNS."""
+        return self._cached("state", self._make_state)
+
+    @property
     def status(self) -> np.ndarray:
         """(n,) WAITING, DRIVING or LEFT."""
-        return np.array(self.status_codes, dtype=np.int8)
+        return self._cached("status", lambda: np.array(self.status_codes, dtype=np.int8))
 
-    @cached_property
+    @property
     def speed_mps(self) -> np.ndarray:
-        return np.array(self.speed, dtype=float)
+        return self._cached("speed", lambda: np.array(self.speed, dtype=float))
 
-    @cached_property
+    @property
     def route_pos_m(self) -> np.ndarray:
         """(n,) front bumper's distance along its route [m]."""
-        return np.array(self.route_pos, dtype=float)
+        return self._cached("route_pos", lambda: np.array(self.route_pos, dtype=float))
 
-    @cached_property
+    @property
     def angle_deg(self) -> np.ndarray:
         """(n,) SUMO's angle, degrees clockwise from north."""
-        return np.array(self.angle, dtype=float)
+        return self._cached("angle", lambda: np.array(self.angle, dtype=float))
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from sumo_bridge.geometry import (candidate_pairs, footprint_corners, overlapping_pairs, rectangle_distance,
                                   rectangles_overlap)
@@ -37,5 +38,8 @@ def test_plain_python_test_agrees_with_numpy_and_prefilter_misses_nothing():
         numpy_hit = bool(overlapping_pairs(footprint_corners(front, angle, L, W)))
         py_hit = rectangles_overlap((*front[0], angle[0]), (*front[1], angle[1]), L, W)
         assert numpy_hit == py_hit
+        pairs, slack = candidate_pairs([0, 1], [tuple(front[0]), tuple(front[1])], L, W)
         if numpy_hit:
-            assert candidate_pairs([0, 1], [tuple(front[0]), tuple(front[1])], L, W) == [(0, 1)]
+            assert pairs == [(0, 1)]
+        else:
+            assert pairs == [(0, 1)] or slack == pytest.approx(np.linalg.norm(front[0] - front[1]) - 2 * np.hypot(L, W / 2))
