@@ -4,11 +4,14 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
 
+from experiments.config import load_experiment
+from experiments.generate import generate
 from experiments.registry import BASELINES, CONTROLLERS
 from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
 from networks import NETWORKS
@@ -45,6 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     _common(sim)
     base = sub.add_parser("baselines", help="every baseline on both networks: episodes.csv, summary.csv")
     _common(base)
+    gen = sub.add_parser("generate", help="make the offline dataset of an experiment file")
+    gen.add_argument("--config", type=Path, required=True, help="experiment YAML file")
+    gen.add_argument("--episodes", type=int, default=None, help="total episodes (keeps the collision share)")
+    gen.add_argument("--out", type=Path, default=None, help="dataset folder (default: the config's)")
+    gen.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -126,7 +135,23 @@ def cmd_baselines(args: argparse.Namespace) -> None:
     print(f"\nwrote {out / 'episodes.csv'} and {out / 'summary.csv'}")
 
 
-COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines}
+def cmd_generate(args: argparse.Namespace) -> None:
+    cfg = load_experiment(args.config)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    out = args.out if args.out is not None else Path(cfg.dataset.out_dir)
+    start = time.perf_counter()
+    manifest = generate(cfg, out, args.episodes, args.workers or default_workers(), progress=not args.no_progress)
+    seconds = time.perf_counter() - start
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    counts = manifest["episodes"]
+    total = counts["aim"] + counts["uncoordinated"]
+    print(f"dataset {out}: {counts['aim']} AIM + {counts['uncoordinated']} collision episodes in "
+          f"{len(manifest['shards'])} shards, {size / 1e6:.1f} MB; this run took {seconds:.1f} s "
+          f"({total / seconds:.1f} episodes/s counting shards already there)")
+
+
+COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from tqdm import tqdm
 from experiments.registry import make_controller
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
-from sumo_bridge.errors import ConfigError
+from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import DRIVING
 
@@ -115,10 +116,13 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True) -> tuple
             bar.update(len(chunk))
     else:
         ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
-        with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=ctx) as pool:
-            for part in pool.map(run_chunk, [job] * len(chunks), chunks):
-                results.extend(part)
-                bar.update(len(part))
+        try:
+            with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=ctx) as pool:
+                for part in pool.map(run_chunk, [job] * len(chunks), chunks):
+                    results.extend(part)
+                    bar.update(len(part))
+        except BrokenProcessPool as exc:
+            raise SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why") from exc
     bar.close()
     episodes = pd.DataFrame([r for r, _ in results], columns=list(EPISODE_COLUMNS))
     trajectories = None

@@ -143,8 +143,8 @@ class IntersectionEnv:
     @property
     def context(self) -> EpisodeContext:
         c = self.cfg
-        return EpisodeContext(self.scenario, self.vehicle_routes, c.dt_s, c.v_max_mps, c.accel_limit_mps2,
-                              c.vehicle.length_m, c.vehicle.width_m)
+        return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
+                              c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:

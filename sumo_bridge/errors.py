@@ -20,3 +20,7 @@ class SumoStartError(IntersectError):
 
 class InsertionError(IntersectError):
     """SUMO did not insert a vehicle at the time the scenario asks for."""
+
+
+class SimulationError(IntersectError):
+    """A simulation could not be completed (a worker process died, a dataset is inconsistent)."""

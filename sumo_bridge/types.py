@@ -80,6 +80,8 @@ class EpisodeContext:
     scenario: Scenario
     routes: tuple[RoutePath, ...]
     """Route of each vehicle, in scenario order."""
+    network_routes: tuple[RoutePath, ...]
+    """Every route of the network, whether or not this scenario uses it."""
     dt_s: float
     v_max_mps: float
     accel_limit_mps2: float

@@ -1,0 +1,259 @@
+"""First-come-first-served tile reservation (Dresner & Stone, JAIR 2008), as a controller.
+
+A vehicle without a reservation asks the manager for one, proposing to cross by accelerating at the
+limit up to v_max (or, failing that, by holding its speed through the box). The manager plays the
+proposal forward step by step with the simulator's own integration, turns it into the time each
+tile is touched (widened by a time buffer, longer on the grid's edge tiles), and accepts it if no
+tile is held by another vehicle then and the plan keeps its distance to the reserved vehicles it
+shares a lane with. An accepted vehicle follows its plan exactly; a refused one keeps able to stop
+before the entry line, braking at most at the limit, and asks again after `retry_interval_s`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from aim.tiles import RouteCoverage, TileGrid, grid_for_routes, route_coverage
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.types import DRIVING, EpisodeContext, Observation
+
+
+@dataclass(frozen=True)
+class AimConfig:
+    """AIM parameters; tile and buffer defaults are the AIM4 simulator's."""
+
+    tile_m: float = 1.0
+    """Side of a square tile [m]."""
+    static_buffer_m: float = 0.25
+    """Margin added around the footprint on every side before mapping it to tiles [m]."""
+    time_buffer_inner_s: float = 0.1
+    """A tile is held this long before and after it is touched [s]."""
+    time_buffer_edge_s: float = 0.25
+    """The same for tiles on the edge of the grid, where vehicles enter and leave [s]."""
+    retry_interval_s: float = 0.5
+    """A refused vehicle asks again after this long [s]."""
+    stop_margin_m: float = 0.5
+    """A vehicle without a reservation stops this far before the entry line [m]."""
+    follow_gap_m: float = 1.0
+    """Least bumper-to-bumper gap to a vehicle ahead on the same lane [m]."""
+    sample_m: float = 0.05
+    """Spacing of the footprint samples that map a route to tiles [m]."""
+
+    def __post_init__(self) -> None:
+        for name in ("tile_m", "retry_interval_s", "sample_m"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"aim.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("static_buffer_m", "time_buffer_inner_s", "time_buffer_edge_s", "stop_margin_m",
+                     "follow_gap_m"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"aim.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A reserved trajectory: speed and route position at steps `start_step`, `start_step` + 1, ..."""
+
+    start_step: int
+    speed_mps: np.ndarray
+    pos_m: np.ndarray
+
+    @property
+    def speed_list(self) -> list[float]:
+        """The speeds as a list, for per-step lookups without numpy scalar overhead."""
+        return self._speed_list
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_speed_list", self.speed_mps.tolist())
+
+    @property
+    def end_step(self) -> int:
+        return self.start_step + len(self.pos_m) - 1
+
+
+def play_forward(pos_m: float, speed_mps: float, hold_until_m: float, route_length_m: float, dt_s: float,
+                 v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds and positions, from now until the route is left, of a vehicle that holds its speed until
+    its front passes `hold_until_m` and then accelerates at `accel_mps2` up to v_max.
+
+    Same integration as the simulator: v' = min(v + a dt, v_max), s' = s + v' dt.
+    """
+    hold_steps = 0
+    if hold_until_m > pos_m:
+        if speed_mps <= 0:
+            raise ValueError("a stopped vehicle cannot hold its speed across the box")
+        hold_steps = int(math.ceil((hold_until_m - pos_m) / (speed_mps * dt_s)))
+    ramp = max(0.0, route_length_m - pos_m - hold_steps * speed_mps * dt_s)
+    n = hold_steps + int((ramp / max(speed_mps, accel_mps2 * dt_s) + 2 * v_max_mps / accel_mps2) / dt_s) + 2
+    k = np.arange(1, n + 1)
+    v = np.where(k <= hold_steps, speed_mps, np.minimum(speed_mps + (k - hold_steps) * accel_mps2 * dt_s, v_max_mps))
+    s = pos_m + np.cumsum(v) * dt_s
+    last = int(np.searchsorted(s, route_length_m, side="right")) + 1  # the step that leaves the route
+    return np.concatenate(([speed_mps], v[:last])), np.concatenate(([pos_m], s[:last]))
+
+
+class ReservationTable:
+    """Owner of every tile at every step of the episode (-1: free)."""
+
+    def __init__(self, n_tiles: int, steps: int = 2048) -> None:
+        self.owner = np.full((steps, n_tiles), -1, dtype=np.int16)
+
+    def _ensure(self, last_step: int) -> None:
+        if last_step >= self.owner.shape[0]:
+            more = np.full((max(last_step + 1, 2 * self.owner.shape[0]) - self.owner.shape[0], self.owner.shape[1]),
+                           -1, dtype=np.int16)
+            self.owner = np.vstack([self.owner, more])
+
+    def is_free(self, steps: np.ndarray, tiles: np.ndarray) -> bool:
+        self._ensure(int(steps.max(initial=0)))
+        return bool(np.all(self.owner[steps, tiles] < 0))
+
+    def reserve(self, steps: np.ndarray, tiles: np.ndarray, vehicle: int) -> None:
+        self._ensure(int(steps.max(initial=0)))
+        self.owner[steps, tiles] = vehicle
+
+
+def tile_cells(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (step, tile) cells a plan holds: each stretch's entry and exit time, widened by its tile's buffer."""
+    live = cover.s_out_m >= plan.pos_m[0]
+    tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+    k = np.arange(len(plan.pos_m), dtype=float)
+    k_in = np.interp(s_in, plan.pos_m, k)
+    k_out = np.interp(s_out, plan.pos_m, k)
+    pad = buffer_steps[tiles]
+    first = plan.start_step + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
+    last = plan.start_step + np.ceil(k_out + pad).astype(np.int64)
+    counts = last - first + 1
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return np.repeat(first, counts) + offsets, np.repeat(tiles, counts)
+
+
+def keeps_distance(mine: Plan, theirs: Plan, my_offset_m: float, their_offset_m: float, near_m: float,
+                   spacing_m: float) -> bool:
+    """Whether two plans on a shared lane stay `spacing_m` apart (front to front) at every common step
+    at which both fronts are beyond `near_m` in the lane's coordinate (route position minus offset)."""
+    lo, hi = max(mine.start_step, theirs.start_step), min(mine.end_step, theirs.end_step)
+    if lo > hi:
+        return True
+    a = mine.pos_m[lo - mine.start_step:hi - mine.start_step + 1] - my_offset_m
+    b = theirs.pos_m[lo - theirs.start_step:hi - theirs.start_step + 1] - their_offset_m
+    both = (a >= near_m) & (b >= near_m)
+    return bool(np.all(np.abs(a[both] - b[both]) >= spacing_m))
+
+
+class AimController:
+    """FCFS tile reservation; see the module docstring."""
+
+    name = "aim"
+    drives = True
+    junction_type = "priority"
+
+    def __init__(self, cfg: AimConfig = AimConfig()) -> None:
+        self.cfg = cfg
+        self._coverage_cache: dict[tuple, tuple[TileGrid, dict[str, RouteCoverage]]] = {}
+
+    # ---- set-up ------------------------------------------------------------------------------------
+    def reset(self, context: EpisodeContext) -> None:
+        self.ctx = context
+        self.grid, coverage = self._coverage(context)
+        self.cover = [coverage[r.route_id] for r in context.routes]
+        dt = context.dt_s
+        edge = self.grid.is_edge()
+        self.buffer_steps = np.where(edge, self.cfg.time_buffer_edge_s, self.cfg.time_buffer_inner_s) / dt
+        self.table = ReservationTable(self.grid.n_tiles)
+        n = len(context.routes)
+        self.plans: list[Plan | None] = [None] * n
+        self.next_request = [0] * n
+        self.retry_steps = max(1, int(round(self.cfg.retry_interval_s / dt)))
+
+    def _coverage(self, context: EpisodeContext) -> tuple[TileGrid, dict[str, RouteCoverage]]:
+        """Grid over every route of the network and each route's coverage, computed once per network."""
+        key = (context.scenario.network, context.vehicle_length_m, context.vehicle_width_m,
+               tuple((r.route_id, r.length_m) for r in context.network_routes))
+        if key not in self._coverage_cache:
+            routes = context.network_routes
+            grid = grid_for_routes(list(routes), self.cfg.tile_m, context.vehicle_width_m)
+            cover = {r.route_id: route_coverage(r, grid, context.vehicle_length_m, context.vehicle_width_m,
+                                                self.cfg.static_buffer_m, self.cfg.sample_m) for r in routes}
+            self._coverage_cache[key] = (grid, cover)
+        return self._coverage_cache[key]
+
+    # ---- each step ---------------------------------------------------------------------------------
+    def act(self, obs: Observation) -> np.ndarray:
+        dt, lim = self.ctx.dt_s, self.ctx.accel_limit_mps2
+        step = int(round(obs.time_s / dt))
+        status, plans = obs.status_codes, self.plans
+        driving = [i for i, st in enumerate(status) if st == DRIVING]
+        if any(plans[i] is None and step >= self.next_request[i] for i in driving):
+            for i in self._askers(obs, driving, step):
+                self._request(i, obs, step)
+        accel = [0.0] * len(plans)
+        for i in driving:
+            plan = plans[i]
+            if plan is not None:
+                k = step - plan.start_step + 1
+                target = plan.speed_list[k] if k < len(plan.speed_list) else self.ctx.v_max_mps
+                a = (target - obs.speed[i]) / dt
+            else:
+                a = self._approach(i, obs, driving)
+            accel[i] = lim if a > lim else (-lim if a < -lim else a)
+        return np.array(accel)
+
+    def _askers(self, obs: Observation, driving: list[int], step: int) -> list[int]:
+        """Vehicles due to ask, nearest to the box first: on each arm only the front-most one without a
+        reservation may ask, so nobody reserves a path through a queued vehicle."""
+        routes = self.ctx.routes
+        front_unreserved: dict[str, int] = {}
+        for i in sorted(driving, key=lambda i: -obs.route_pos[i]):
+            arm = routes[i].origin
+            if self.plans[i] is None and arm not in front_unreserved:
+                front_unreserved[arm] = i
+        due = [i for i in front_unreserved.values() if step >= self.next_request[i]]
+        return sorted(due, key=lambda i: routes[i].box_entry_m - obs.route_pos[i])
+
+    def _request(self, i: int, obs: Observation, step: int) -> None:
+        route, ctx = self.ctx.routes[i], self.ctx
+        pos, speed = obs.route_pos[i], obs.speed[i]
+        proposals = [pos]  # accelerate from now
+        if speed > 1.0:
+            proposals.append(route.box_exit_m + ctx.vehicle_length_m)  # hold the speed through the box
+        for hold_until in proposals:
+            v, s = play_forward(pos, speed, hold_until, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
+            plan = Plan(step, v, s)
+            steps, tiles = tile_cells(plan, self.cover[i], self.buffer_steps)
+            if self.table.is_free(steps, tiles) and self._spaced(i, plan):
+                self.table.reserve(steps, tiles, i)
+                self.plans[i] = plan
+                return
+        self.next_request[i] = step + self.retry_steps
+
+    def _spaced(self, i: int, plan: Plan) -> bool:
+        """The plan keeps its distance to every reserved plan that shares its approach or exit lane."""
+        ctx, routes = self.ctx, self.ctx.routes
+        spacing = ctx.vehicle_length_m + self.cfg.follow_gap_m
+        mine = routes[i]
+        for j, other in enumerate(self.plans):
+            if other is None or j == i:
+                continue
+            theirs = routes[j]
+            if theirs.origin == mine.origin and not keeps_distance(
+                    plan, other, 0.0, 0.0, -math.inf, spacing):
+                return False
+            if theirs.destination == mine.destination and not keeps_distance(
+                    plan, other, mine.box_exit_m, theirs.box_exit_m, -ctx.vehicle_length_m, spacing):
+                return False
+        return True
+
+    def _approach(self, i: int, obs: Observation, driving: list[int]) -> float:
+        """Acceleration of a vehicle without a reservation: as fast as allowed while it can still stop
+        before the entry line and behind the vehicle ahead on its arm."""
+        ctx, route = self.ctx, self.ctx.routes[i]
+        room = route.box_entry_m - self.cfg.stop_margin_m - obs.route_pos[i]
+        for j in driving:
+            if j != i and ctx.routes[j].origin == route.origin and obs.route_pos[j] > obs.route_pos[i]:
+                room = min(room, obs.route_pos[j] - ctx.vehicle_length_m - self.cfg.follow_gap_m - obs.route_pos[i])
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        # Fastest next speed v' from which braking at b still stops within the room left after this step.
+        v_safe = max(0.0, -b * dt / 2 + math.sqrt((b * dt / 2) ** 2 + 2 * b * max(room, 0.0)) - b * dt)
+        return (min(v_safe, ctx.v_max_mps) - obs.speed[i]) / dt

@@ -1,0 +1,175 @@
+"""The offline dataset on disk: shards of flat arrays, an episode index, and a JSON manifest.
+
+Layout of a dataset folder:
+
+    manifest.json            resolved config, seed, counts, format version, shard list with checksums
+    shard-aim-00000/         one shard: every array as a .npy file (memory-mapped on read)
+        states.npy           (T, n, 6) float32   per step: the paper's state of every vehicle slot
+        status.npy           (T, n)    int8      0 not yet entered, 1 driving, 2 left
+        actions.npy          (T, n)    float32   commanded accelerations [m/s^2]
+        rewards.npy          (T,)      float32
+        timesteps.npy        (T,)      int32     step index within the episode
+        episodes.npy         (E,)      structured: offset, length, collision, source, seed, index, return
+        checksum             sha256 of the files above, in this order
+
+T counts the steps of every episode of the shard end to end; episode e is rows
+offset[e] .. offset[e] + length[e] - 1. A shard is written under a temporary name and renamed, so a
+shard folder that exists is complete; its checksum is checked again when the dataset is opened.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sumo_bridge.errors import SimulationError
+
+FORMAT_VERSION = 1
+ARRAYS = ("states", "status", "actions", "rewards", "timesteps", "episodes")
+SOURCES = {"aim": 0, "uncoordinated": 1}
+EPISODE_DTYPE = np.dtype([("offset", "<i8"), ("length", "<i4"), ("collision", "u1"), ("source", "u1"),
+                          ("seed", "<i8"), ("index", "<i8"), ("return", "<f8")])
+
+
+class DatasetError(SimulationError):
+    """A dataset on disk is missing, truncated, corrupt or made from another config."""
+
+
+@dataclass
+class ShardData:
+    """One shard in memory, ready to write."""
+
+    states: np.ndarray
+    status: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    timesteps: np.ndarray
+    episodes: np.ndarray
+
+
+def checksum_files(folder: Path) -> str:
+    digest = hashlib.sha256()
+    for name in ARRAYS:
+        with open(folder / f"{name}.npy", "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def write_shard(data: ShardData, folder: Path) -> str:
+    """Write a shard atomically (temporary folder, then rename); returns its checksum."""
+    tmp = folder.with_name(folder.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name in ARRAYS:
+        np.save(tmp / f"{name}.npy", getattr(data, name), allow_pickle=False)
+    digest = checksum_files(tmp)
+    (tmp / "checksum").write_text(digest + "\n")
+    os.replace(tmp, folder)
+    return digest
+
+
+def write_json_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def verify_shard(folder: Path) -> str:
+    """The shard's checksum, after checking that every file is there and matches it."""
+    if not folder.is_dir():
+        raise DatasetError(f"dataset shard missing: {folder}")
+    try:
+        expected = (folder / "checksum").read_text().strip()
+        actual = checksum_files(folder)
+    except OSError as exc:
+        raise DatasetError(f"dataset shard {folder} is incomplete: {exc.strerror or exc}") from exc
+    if actual != expected:
+        raise DatasetError(f"dataset shard {folder} is corrupt: checksum mismatch")
+    return actual
+
+
+class Dataset:
+    """Read-only view of a finished dataset; arrays are memory-mapped, nothing is loaded up front."""
+
+    def __init__(self, path: Path | str, verify: bool = True) -> None:
+        self.path = Path(path)
+        manifest = self.path / "manifest.json"
+        if not manifest.is_file():
+            raise DatasetError(f"no finished dataset at {self.path} (manifest.json missing)")
+        try:
+            self.manifest = json.loads(manifest.read_text())
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{manifest} is not valid JSON: {exc}") from exc
+        if self.manifest.get("format_version") != FORMAT_VERSION:
+            raise DatasetError(f"{manifest}: format version {self.manifest.get('format_version')}, "
+                               f"this reader reads {FORMAT_VERSION}")
+        self.shards = [self._open_shard(entry, verify) for entry in self.manifest["shards"]]
+        counts = [len(s["episodes"]) for s in self.shards]
+        self._first = np.concatenate(([0], np.cumsum(counts)))
+        self.n_episodes = int(self._first[-1])
+
+    def _open_shard(self, entry: dict, verify: bool) -> dict[str, np.ndarray]:
+        folder = self.path / entry["name"]
+        if verify and verify_shard(folder) != entry["checksum"]:
+            raise DatasetError(f"dataset shard {folder} does not match the manifest's checksum")
+        try:
+            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False) for name in ARRAYS}
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"dataset shard {folder} cannot be read: {exc}") from exc
+        if len(arrays["episodes"]) != entry["episodes"]:
+            raise DatasetError(f"dataset shard {folder} holds {len(arrays['episodes'])} episodes, "
+                               f"the manifest says {entry['episodes']}")
+        return arrays
+
+    def _locate(self, i: int) -> tuple[dict[str, np.ndarray], np.void]:
+        if not 0 <= i < self.n_episodes:
+            raise IndexError(f"episode {i} out of range 0..{self.n_episodes - 1}")
+        k = int(np.searchsorted(self._first, i, side="right") - 1)
+        shard = self.shards[k]
+        return shard, shard["episodes"][i - self._first[k]]
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        """Arrays of episode i (copies), plus its index row under 'meta'."""
+        shard, meta = self._locate(i)
+        lo, hi = int(meta["offset"]), int(meta["offset"]) + int(meta["length"])
+        out = {name: np.array(shard[name][lo:hi]) for name in ARRAYS if name != "episodes"}
+        out["meta"] = meta
+        return out
+
+    def lengths(self) -> np.ndarray:
+        return np.concatenate([np.asarray(s["episodes"]["length"]) for s in self.shards])
+
+    def windows(self, k: int, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """`batch` random windows of `k` consecutive steps, episodes drawn in proportion to their length.
+
+        A window that starts less than k steps from its episode's end is padded at the end; `mask` is 1 on
+        real steps. Returns-to-go are computed within the episode: rtg[t] = sum of rewards from t on.
+        """
+        lengths = self.lengths()
+        eps = rng.choice(self.n_episodes, size=batch, p=lengths / lengths.sum())
+        n_slots, n_feat = self.shards[0]["states"].shape[1:]
+        out = {"states": np.zeros((batch, k, n_slots, n_feat), np.float32),
+               "status": np.zeros((batch, k, n_slots), np.int8),
+               "actions": np.zeros((batch, k, n_slots), np.float32),
+               "rtg": np.zeros((batch, k), np.float32), "timesteps": np.zeros((batch, k), np.int32),
+               "mask": np.zeros((batch, k), np.float32)}
+        for b, i in enumerate(eps):
+            shard, meta = self._locate(int(i))
+            length, offset = int(meta["length"]), int(meta["offset"])
+            start = int(rng.integers(0, length))
+            stop = min(start + k, length)
+            rows = slice(offset + start, offset + stop)
+            m = stop - start
+            rewards = np.asarray(shard["rewards"][offset + start:offset + length], dtype=np.float64)
+            out["rtg"][b, :m] = np.cumsum(rewards[::-1])[::-1][:m]
+            for name in ("states", "status", "actions", "timesteps"):
+                out[name][b, :m] = shard[name][rows]
+            out["mask"][b, :m] = 1.0
+        return out

@@ -1,0 +1,195 @@
+"""`intersect generate`: the offline dataset, AIM episodes plus uncoordinated collision episodes.
+
+Work is cut into shards whose content depends only on the config and the shard's position, so the
+dataset is byte-identical whatever the number of workers, and an interrupted run resumes by making
+only the shards that are missing.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import shutil
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from aim.manager import AimConfig, AimController
+from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, DatasetError, ShardData, verify_shard,
+                        write_json_atomic, write_shard)
+from experiments.config import ExperimentConfig, resolved
+from experiments.registry import make_controller
+from sumo_bridge.env import IntersectionEnv
+from sumo_bridge.episode import EpisodeRecord, run_episode
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import entry_combinations, make_scenario
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """Episodes `first` .. `first + count - 1` of one source."""
+
+    name: str
+    source: str
+    first: int
+    count: int
+
+
+def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[int, int]:
+    """(collision-free, collision) episode counts; `episodes` rescales the total keeping the share."""
+    d = cfg.dataset
+    n_free = d.collision_free_per_combination * len(entry_combinations(cfg.env.network, cfg.scenario.n_vehicles))
+    n_col = int(round(n_free * d.collision_share))
+    if episodes is not None:
+        if episodes < 1:
+            raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+        n_free = int(round(episodes / (1 + d.collision_share)))
+        n_col = episodes - n_free
+    return n_free, n_col
+
+
+def plan_shards(cfg: ExperimentConfig, n_free: int, n_col: int) -> list[ShardSpec]:
+    size = cfg.dataset.shard_episodes
+    specs = []
+    for source, total in (("aim", n_free), ("uncoordinated", n_col)):
+        for k, first in enumerate(range(0, total, size)):
+            specs.append(ShardSpec(f"shard-{source}-{k:05d}", source, first, min(size, total - first)))
+    return specs
+
+
+_ENVS: dict[tuple, IntersectionEnv] = {}
+"""This process's environment (libsumo holds one simulation per process)."""
+
+
+def _env(cfg: ExperimentConfig) -> IntersectionEnv:
+    key = (cfg.env, "priority")
+    if key not in _ENVS:
+        _ENVS.clear()
+        _ENVS[key] = IntersectionEnv(cfg.env, "priority")
+    return _ENVS[key]
+
+
+def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> tuple[EpisodeRecord, int]:
+    """Collision episode c: the first of its candidate scenarios in which the uncoordinated run collides."""
+    controller = make_controller("uncoordinated")
+    tries = cfg.dataset.max_collision_tries
+    for t in range(tries):
+        index = c * tries + t
+        record = run_episode(env, controller, make_scenario(cfg.env.network, cfg.scenario, "collision",
+                                                             cfg.dataset.seed, index))
+        if record.metrics["collision"]:
+            return record, index
+    raise DatasetError(f"no collision in {tries} uncoordinated scenarios for collision episode {c}")
+
+
+_AIM: dict[AimConfig, AimController] = {}
+"""This process's AIM manager per config: its route coverage is computed once."""
+
+
+def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
+    """Run one shard's episodes in this process."""
+    env = _env(cfg)
+    controller = _AIM.setdefault(cfg.aim, AimController(cfg.aim)) if spec.source == "aim" else None
+    records = []
+    for e in range(spec.first, spec.first + spec.count):
+        if spec.source == "aim":
+            scenario = make_scenario(cfg.env.network, cfg.scenario, "train", cfg.dataset.seed, e, per_combination=True)
+            records.append((run_episode(env, controller, scenario), e))
+        else:
+            records.append(_collision_episode(cfg, env, e))
+    return pack(records, SOURCES[spec.source], cfg.dataset.seed)
+
+
+def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> ShardData:
+    """Concatenate episodes into a shard: the state before each action, the action, its reward."""
+    states, status, actions, rewards, steps = [], [], [], [], []
+    index = np.zeros(len(records), dtype=EPISODE_DTYPE)
+    offset = 0
+    for k, (rec, scenario_index) in enumerate(records):
+        obs = rec.observations[:-1]
+        states.append(np.stack([o.state for o in obs]).astype(np.float32))
+        status.append(np.array([o.status_codes for o in obs], dtype=np.int8))
+        actions.append(rec.actions_mps2.astype(np.float32))
+        rewards.append(rec.rewards.astype(np.float32))
+        steps.append(np.arange(len(obs), dtype=np.int32))
+        index[k] = (offset, len(obs), rec.metrics["collision"], source, seed, scenario_index, rec.metrics["return"])
+        offset += len(obs)
+    return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(actions),
+                     np.concatenate(rewards), np.concatenate(steps), index)
+
+
+def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tuple[str, str, int]:
+    digest = write_shard(make_shard(cfg, spec), Path(folder) / spec.name)
+    return spec.name, digest, spec.count
+
+
+def _lock(cfg_data: dict, out: Path) -> None:
+    """Record the config a dataset folder is being made from; refuse a folder made from another."""
+    import json
+
+    lock = out / "run.json"
+    if lock.is_file():
+        previous = json.loads(lock.read_text())
+        if previous != cfg_data:
+            differ = sorted(k for k in set(previous) | set(cfg_data) if previous.get(k) != cfg_data.get(k))
+            raise DatasetError(f"{out} holds a dataset made from a different config (differs in: "
+                               f"{', '.join(differ)}); choose another --out or remove it")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(cfg_data, lock)
+
+
+def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, workers: int = 1,
+             progress: bool = True) -> dict:
+    """Make (or finish) the dataset in `out`; returns its manifest."""
+    n_free, n_col = episode_counts(cfg, episodes)
+    cfg = replace(cfg, dataset=replace(cfg.dataset, out_dir=str(out)))
+    run = {"config": resolved(cfg), "episodes": {"aim": n_free, "uncoordinated": n_col},
+           "format_version": FORMAT_VERSION}
+    run["config"]["dataset"].pop("out_dir")  # where it lives, and the file's name, are not what it is
+    run["config"].pop("name")
+    try:
+        _lock(run, out)
+    except OSError as exc:
+        raise ConfigError(f"cannot write the dataset to {out}: {exc.strerror or exc}") from exc
+    specs = plan_shards(cfg, n_free, n_col)
+    done = {s.name: verify_shard(out / s.name) for s in specs if _complete(out / s.name)}
+    todo = [s for s in specs if s.name not in done]
+    bar = tqdm(total=n_free + n_col, initial=sum(s.count for s in specs if s.name in done), unit="ep",
+               desc=f"generate {out.name}", disable=not progress, smoothing=0.1)
+    if workers <= 1:
+        for spec in todo:
+            name, digest, count = _make_and_write(cfg, spec, str(out))
+            done[name] = digest
+            bar.update(count)
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo) or 1), mp_context=ctx) as pool:
+            pending = {pool.submit(_make_and_write, cfg, spec, str(out)) for spec in todo}
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    name, digest, count = f.result()
+                    done[name] = digest
+                    bar.update(count)
+    bar.close()
+    manifest = {**run, "shards": [{"name": s.name, "source": s.source, "episodes": s.count,
+                                   "checksum": done[s.name]} for s in specs]}
+    write_json_atomic(manifest, out / "manifest.json")
+    return manifest
+
+
+def _complete(folder: Path) -> bool:
+    """Whether a shard folder from an earlier run is whole; a damaged one is removed to be made again."""
+    if not folder.is_dir():
+        stale = folder.with_name(folder.name + ".tmp")
+        if stale.exists():
+            shutil.rmtree(stale)
+        return False
+    try:
+        verify_shard(folder)
+        return True
+    except DatasetError:
+        shutil.rmtree(folder)
+        return False

@@ -1,0 +1,11 @@
+# The paper's data: 500 AIM episodes for each of the 1,024 entry combinations (512,000) plus 10 %
+# collision episodes (51,200): 563,200 episodes.
+env:
+  network: four_way
+scenario:
+  n_vehicles: 5
+dataset:
+  out_dir: datasets/paper
+  collision_free_per_combination: 500
+  collision_share: 0.10
+  seed: 0

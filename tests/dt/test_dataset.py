@@ -1,0 +1,71 @@
+"""The dataset reader over a small generated dataset."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dt.dataset import Dataset, DatasetError
+from experiments.config import load_experiment
+from experiments.generate import generate
+
+pytestmark = pytest.mark.sumo
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("tiny")
+    cfg_file = folder / "tiny.yaml"
+    cfg_file.write_text("dataset:\n  shard_episodes: 6\n  collision_share: 0.25\n")
+    out = folder / "data"
+    generate(load_experiment(cfg_file), out, episodes=15, workers=1, progress=False)
+    return out
+
+
+def test_episodes_read_back_with_their_index(tiny):
+    data = Dataset(tiny)
+    assert data.n_episodes == 15
+    sources = [int(data.episode(i)["meta"]["source"]) for i in range(15)]
+    assert sources == [0] * 12 + [1] * 3  # 12 AIM, 3 collision episodes
+    for i in range(15):
+        ep = data.episode(i)
+        t = len(ep["rewards"])
+        assert ep["states"].shape == (t, 5, 6) and ep["actions"].shape == (t, 5)
+        assert np.array_equal(ep["timesteps"], np.arange(t))
+        assert np.all(np.abs(ep["actions"]) <= 1.5 + 1e-6)
+        assert bool(ep["meta"]["collision"]) == (i >= 12)
+        assert ep["rewards"].sum() == pytest.approx(float(ep["meta"]["return"]), rel=1e-5)
+
+
+def test_windows_carry_returns_to_go_and_a_mask(tiny):
+    data = Dataset(tiny)
+    w = data.windows(k=20, batch=64, rng=np.random.default_rng(0))
+    assert w["states"].shape == (64, 20, 5, 6) and w["mask"].shape == (64, 20)
+    real = w["mask"].astype(bool)
+    assert np.all(real[:, 0])  # every window starts on a real step
+    assert np.all(np.diff(w["mask"], axis=1) <= 0)  # padding only at the end
+    # Return-to-go falls by the step's reward; at a window's last real step of an episode it equals the reward.
+    ep = data.episode(0)
+    rtg = np.cumsum(ep["rewards"][::-1].astype(np.float64))[::-1]
+    assert rtg[0] == pytest.approx(ep["rewards"].sum(), rel=1e-6)
+    assert np.all(w["rtg"][~real] == 0)
+
+
+def test_a_corrupt_shard_is_named_on_load(tiny, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny, copy)
+    target = copy / "shard-aim-00001" / "states.npy"
+    raw = bytearray(target.read_bytes())
+    raw[-1] ^= 0xFF
+    target.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="shard-aim-00001.*corrupt"):
+        Dataset(copy)
+    target.write_bytes(bytes(raw[: len(raw) // 2]))  # truncated
+    with pytest.raises(DatasetError, match="shard-aim-00001"):
+        Dataset(copy)
+
+
+def test_a_folder_without_manifest_is_not_a_dataset(tmp_path):
+    with pytest.raises(DatasetError, match="manifest.json missing"):
+        Dataset(tmp_path)

@@ -1,0 +1,106 @@
+"""`intersect generate`: determinism, resuming, refusing a foreign config, config errors."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.sumo
+
+CONFIG = "dataset:\n  shard_episodes: 5\n  collision_share: 0.25\n  seed: 3\n"
+
+
+def intersect(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
+                          timeout=600, **kw)
+
+
+def files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def config(tmp_path) -> Path:
+    path = tmp_path / "small.yaml"
+    path.write_text(CONFIG)
+    return path
+
+
+def test_same_config_gives_the_same_bytes_whatever_the_workers(tmp_path, config):
+    outs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        done = intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(out),
+                         "--workers", str(workers), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        assert "16 AIM + 4 collision episodes in 5 shards" in done.stdout
+        outs.append(files(out))
+    assert outs[0] == outs[1]
+
+
+def test_an_interrupted_run_resumes_to_the_same_bytes(tmp_path, config):
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(whole),
+                     "--workers", "1", "--no-progress").returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "generate", "--config", str(config),
+                             "--episodes", "20", "--out", str(cut), "--workers", "1", "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "shard-aim-00000").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (cut / "manifest.json").exists()
+    assert (cut / "shard-aim-00000").exists() and not (cut / "shard-uncoordinated-00000").exists()
+    again = intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(cut),
+                      "--workers", "1", "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert files(cut) == files(whole)
+
+
+def test_a_dataset_from_another_config_is_refused_and_left_alone(tmp_path, config):
+    out = tmp_path / "data"
+    assert intersect("generate", "--config", str(config), "--episodes", "6", "--out", str(out),
+                     "--no-progress").returncode == 0
+    before = files(out)
+    other = tmp_path / "other.yaml"
+    other.write_text(CONFIG.replace("seed: 3", "seed: 4"))
+    done = intersect("generate", "--config", str(other), "--episodes", "6", "--out", str(out), "--no-progress")
+    assert done.returncode == 2
+    line = done.stderr.strip()
+    assert "different config" in line and "\n" not in line and "config" in line
+    assert files(out) == before
+
+
+@pytest.mark.parametrize("text, message", [
+    ("dataset:\n  shard_size: 5\n", "dataset.shard_size: unknown key"),
+    ("dataset:\n  seed: three\n", "dataset.seed: expected int"),
+    ("scenario:\n  n_vehicles: 20\n", "vehicles must be between 1 and 12"),
+    ("env: [1, 2\n", "not valid YAML"),
+    ("aim:\n  tile_m: -1\n", "aim.tile_m must be > 0"),
+])
+def test_bad_experiment_files_are_one_line_errors_and_write_nothing(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    out = tmp_path / "data"
+    done = intersect("generate", "--config", str(path), "--out", str(out), "--no-progress")
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and str(path) in lines[0], done.stderr
+    assert not out.exists()
+
+
+def test_a_missing_experiment_file_is_named(tmp_path):
+    done = intersect("generate", "--config", str(tmp_path / "nope.yaml"), "--no-progress")
+    assert done.returncode == 2 and "experiment file not found" in done.stderr
+
+
+def test_every_experiment_file_in_the_repo_validates():
+    from experiments.config import load_experiment
+
+    for path in sorted(Path("experiments").glob("*.yaml")):
+        load_experiment(path)
