@@ -51,25 +51,18 @@ class AimConfig:
                 raise ConfigError(f"aim.{name} must be >= 0, got {getattr(self, name)}")
 
 
-@dataclass(frozen=True)
 class Plan:
     """A reserved trajectory: speed and route position at steps `start_step`, `start_step` + 1, ..."""
 
-    start_step: int
-    speed_mps: np.ndarray
-    pos_m: np.ndarray
+    __slots__ = ("start_step", "speed_mps", "pos_m", "speed_list", "end_step")
 
-    @property
-    def speed_list(self) -> list[float]:
+    def __init__(self, start_step: int, speed_mps: np.ndarray, pos_m: np.ndarray) -> None:
+        self.start_step = start_step
+        self.speed_mps = speed_mps
+        self.pos_m = pos_m
+        self.speed_list: list[float] = speed_mps.tolist()
         """The speeds as a list, for per-step lookups without numpy scalar overhead."""
-        return self._speed_list
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "_speed_list", self.speed_mps.tolist())
-
-    @property
-    def end_step(self) -> int:
-        return self.start_step + len(self.pos_m) - 1
+        self.end_step = start_step + len(pos_m) - 1
 
 
 def play_forward(pos_m: float, speed_mps: float, hold_until_m: float, route_length_m: float, dt_s: float,
@@ -164,8 +157,10 @@ class AimController:
         self.table = ReservationTable(self.grid.n_tiles)
         n = len(context.routes)
         self.plans: list[Plan | None] = [None] * n
-        self.next_request = [0] * n
+        # A vehicle first asks on entering (its entry step); after a refusal, `retry_interval_s` later.
+        self.next_request = [int(round(v.entry_time_s / dt)) for v in context.scenario.vehicles]
         self.retry_steps = max(1, int(round(self.cfg.retry_interval_s / dt)))
+        self._next_ask_step = 0
 
     def _coverage(self, context: EpisodeContext) -> tuple[TileGrid, dict[str, RouteCoverage]]:
         """Grid over every route of the network and each route's coverage, computed once per network."""
@@ -185,9 +180,11 @@ class AimController:
         step = int(round(obs.time_s / dt))
         status, plans = obs.status_codes, self.plans
         driving = [i for i, st in enumerate(status) if st == DRIVING]
-        if any(plans[i] is None and step >= self.next_request[i] for i in driving):
+        if step >= self._next_ask_step:
             for i in self._askers(obs, driving, step):
                 self._request(i, obs, step)
+            waiting = [self.next_request[i] for i, p in enumerate(plans) if p is None]
+            self._next_ask_step = max(step + 1, min(waiting, default=1 << 62))
         accel = [0.0] * len(plans)
         for i in driving:
             plan = plans[i]

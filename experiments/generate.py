@@ -21,7 +21,7 @@ from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, DatasetError, Sh
 from experiments.config import ExperimentConfig, resolved
 from experiments.registry import make_controller
 from sumo_bridge.env import IntersectionEnv
-from sumo_bridge.episode import EpisodeRecord, run_episode
+from sumo_bridge.episode import EpisodeRecord, run_episode, stacked_states
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import entry_combinations, make_scenario
 
@@ -108,7 +108,7 @@ def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> Sh
     offset = 0
     for k, (rec, scenario_index) in enumerate(records):
         obs = rec.observations[:-1]
-        states.append(np.stack([o.state for o in obs]).astype(np.float32))
+        states.append(stacked_states(obs).astype(np.float32))
         status.append(np.array([o.status_codes for o in obs], dtype=np.int8))
         actions.append(rec.actions_mps2.astype(np.float32))
         rewards.append(rec.rewards.astype(np.float32))

@@ -17,7 +17,7 @@ from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
 from sumo_bridge.scenarios import Scenario, check_network
-from sumo_bridge.session import SumoSession, VehicleType
+from sumo_bridge.session import INSERT_OFFSET_M, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
 
@@ -144,7 +144,8 @@ class IntersectionEnv:
     def context(self) -> EpisodeContext:
         c = self.cfg
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
-                              c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m)
+                              c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
+                              c.vehicle.length_m + INSERT_OFFSET_M)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:

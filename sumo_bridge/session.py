@@ -19,6 +19,9 @@ import libsumo  # noqa: E402  (SUMO_HOME must be set first)
 from libsumo import _libsumo  # noqa: E402
 
 VEHICLE_TYPE = "intersect_car"
+INSERT_OFFSET_M = 0.1
+"""With departPos=base SUMO puts an inserted vehicle's front this far beyond its length from the lane's
+start (measured with SUMO 1.28: 5.1 m for a 5 m car); a test checks it."""
 
 # The per-step getters and setters, bound to libsumo's compiled module: its Python wrappers add a
 # function frame per call, which for 5 vehicles x 5 calls a step was a sixth of the step's cost.

@@ -87,6 +87,8 @@ class EpisodeContext:
     accel_limit_mps2: float
     vehicle_length_m: float
     vehicle_width_m: float
+    entry_pos_m: float
+    """Route position of a vehicle's front bumper when it enters [m]."""
 
 
 class Controller(Protocol):

@@ -42,3 +42,10 @@ def test_heading_in_state_is_counter_clockwise_from_east(make_env):
     obs = env.reset(Scenario("four_way", (VehicleSpec(0.0, "W", "E", 10.0), VehicleSpec(0.0, "S", "N", 10.0))))
     assert obs.state[:, 3] == pytest.approx([0.0, np.pi / 2])
     assert obs.state[0, 4:] == pytest.approx(env.routes["W_to_E"].destination_xy_m)
+
+
+def test_vehicles_enter_where_the_context_says(make_env):
+    env = make_env()
+    obs = env.reset(Scenario("four_way", (VehicleSpec(0.0, "E", "W", 10.0),)))
+    assert obs.route_pos_m[0] == pytest.approx(env.context.entry_pos_m, abs=1e-9)
+    assert obs.speed_mps[0] == 10.0

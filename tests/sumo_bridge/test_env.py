@@ -1,6 +1,7 @@
 """Reward, metrics and episode ends, against real SUMO."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
@@ -49,3 +50,12 @@ def test_gymnasium_env_passes_the_checker_and_plays_an_episode():
         done, steps = terminated or truncated, steps + 1
     assert steps > 10
     env.close()
+
+
+def test_stacked_states_equal_each_observations_state(make_env):
+    from sumo_bridge.episode import stacked_states
+    from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+
+    env = make_env()
+    rec = run_episode(env, Uncoordinated(), make_scenario("four_way", ScenarioConfig(), "test", 0, 2))
+    assert np.array_equal(stacked_states(rec.observations), np.stack([o.state for o in rec.observations]))

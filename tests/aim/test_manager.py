@@ -1,0 +1,66 @@
+"""AIM's planning pieces without SUMO, and the manager end to end in SUMO."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aim.manager import AimConfig, Plan, ReservationTable, keeps_distance, play_forward, tile_cells
+from aim.tiles import RouteCoverage
+from experiments.simulate import SimulateJob, simulate
+from sumo_bridge.env import EnvConfig
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import ScenarioConfig
+
+
+def test_play_forward_uses_the_simulator_integration():
+    v, s = play_forward(10.0, 10.0, 10.0, 60.0, 0.1, 13.89, 1.5)
+    assert v[0] == 10.0 and s[0] == 10.0
+    assert np.allclose(v[1:], np.minimum(10.0 + 0.15 * np.arange(1, len(v)), 13.89))
+    assert np.allclose(np.diff(s), v[1:] * 0.1)
+    assert s[-1] > 60.0 >= s[-2]  # ends on the step that leaves the route
+
+
+def test_hold_keeps_the_speed_until_the_given_position():
+    v, s = play_forward(0.0, 8.0, 20.0, 50.0, 0.1, 13.89, 1.5)
+    held = s[:-1] < 20.0
+    assert np.all(v[1:][held] == 8.0) and v[-1] > 8.0
+
+
+def test_reservation_conflicts_only_where_cells_meet():
+    cover = RouteCoverage(np.array([3, 4]), np.array([10.0, 12.0]), np.array([12.0, 14.0]), 10.0, 14.0)
+    plan = Plan(100, np.full(41, 10.0), 0.0 + np.arange(41) * 1.0)  # 10 m/s, 1 m per step
+    steps, tiles = tile_cells(plan, cover, np.zeros(5) + 1.0)
+    assert set(tiles.tolist()) == {3, 4}
+    assert steps[tiles == 3].min() == 109 and steps[tiles == 3].max() == 113  # s 10..12, +-1 step
+    table = ReservationTable(n_tiles=5)
+    assert table.is_free(steps, tiles)
+    table.reserve(steps, tiles, vehicle=0)
+    assert not table.is_free(np.array([111]), np.array([3]))
+    assert table.is_free(np.array([111]), np.array([2]))
+    assert table.is_free(np.array([5000]), np.array([3]))  # the table grows on demand
+
+
+def test_plans_on_a_shared_lane_must_keep_their_spacing():
+    lead = Plan(0, np.full(50, 10.0), 20.0 + np.arange(50) * 1.0)
+    close = Plan(0, np.full(50, 10.0), 16.0 + np.arange(50) * 1.0)
+    far = Plan(0, np.full(50, 10.0), 10.0 + np.arange(50) * 1.0)
+    assert not keeps_distance(close, lead, 0.0, 0.0, -np.inf, 6.0)
+    assert keeps_distance(far, lead, 0.0, 0.0, -np.inf, 6.0)
+
+
+def test_bad_aim_values_are_refused():
+    with pytest.raises(ConfigError, match="aim.tile_m"):
+        AimConfig(tile_m=0)
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("network", ["four_way", "three_way"])
+@pytest.mark.parametrize("vehicles", [3, 5, 8])
+def test_aim_is_collision_free_and_never_stuck(network, vehicles):
+    job = SimulateJob(controller="aim", scenarios=60, seed=11, env=EnvConfig(network=network),
+                      scenario=ScenarioConfig(n_vehicles=vehicles))
+    episodes, _ = simulate(job, workers=2, progress=False)
+    assert episodes["collision"].sum() == 0
+    assert not episodes["stuck"].any() and (episodes["vehicles_left"] == vehicles).all()
+    assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
+    assert episodes["mean_delay_s"].mean() > 0  # it does make vehicles wait
