@@ -37,10 +37,6 @@ def _chain(t0: float, s0: float, v0: float, parts: list[tuple[float, float]]) ->
     return out
 
 
-def _after_line(t: float, s: float, v: float, k: Kinematics) -> list[tuple[float, float]]:
-    return [(k.accel_mps2, max(0.0, (k.v_max_mps - v) / k.accel_mps2))]
-
-
 def position_plan(vm: VehicleModel, mode: str, when_s: float, k: Kinematics) -> list[Segment]:
     """Continuous position plan of one vehicle for its scheduled mode and time."""
     a, v0 = k.accel_mps2, vm.entry_speed_mps
@@ -68,12 +64,10 @@ def position_plan(vm: VehicleModel, mode: str, when_s: float, k: Kinematics) -> 
 
 
 def plan_position(segments: list[Segment], t_s: float) -> float:
-    for seg in segments:
-        if t_s < seg.t0_s + seg.duration_s or math.isinf(seg.duration_s):
-            dt = max(0.0, t_s - seg.t0_s)
-            return seg.s0_m + seg.v0_mps * dt + seg.accel_mps2 * dt * dt / 2
-    last = segments[-1]
-    return last.s0_m
+    """Planned front position at time t [m]; before the first segment, its start."""
+    seg = next(s for s in segments if t_s < s.t0_s + s.duration_s)  # the last one never ends
+    dt = max(0.0, t_s - seg.t0_s)
+    return seg.s0_m + seg.v0_mps * dt + seg.accel_mps2 * dt * dt / 2
 
 
 class OptimalController:

@@ -352,12 +352,29 @@ def solve_milp(p: Problem, time_limit_s: float = 60.0) -> Schedule:
     return Schedule(times, modes, _delay(p, times, modes), "milp", time.perf_counter() - start)
 
 
+def _new_highs(highspy):
+    """A HiGHS instance, created with stdout closed: its first creation in a process prints a banner
+    that would end up in the middle of the suite's tables."""
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            return highspy.Highs()
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
 def _highs(cost: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, lb: np.ndarray, ub: np.ndarray,
            first_integer: int, time_limit_s: float) -> np.ndarray:
     """Minimise cost @ x subject to lo <= a @ x <= hi, lb <= x <= ub, x[first_integer:] integer (HiGHS)."""
     import highspy
 
-    h = highspy.Highs()
+    h = _new_highs(highspy)
     h.setOptionValue("output_flag", False)
     h.setOptionValue("time_limit", float(time_limit_s))
     h.setOptionValue("mip_rel_gap", 1e-9)

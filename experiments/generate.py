@@ -90,7 +90,9 @@ _AIM: dict[AimConfig, AimController] = {}
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
     """Run one shard's episodes in this process."""
     env = _env(cfg)
-    controller = _AIM.setdefault(cfg.aim, AimController(cfg.aim)) if spec.source == "aim" else None
+    if spec.source == "aim" and cfg.aim not in _AIM:
+        _AIM[cfg.aim] = AimController(cfg.aim)
+    controller = _AIM.get(cfg.aim) if spec.source == "aim" else None
     records = []
     for e in range(spec.first, spec.first + spec.count):
         if spec.source == "aim":

@@ -22,7 +22,7 @@ from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
-from sumo_bridge.types import DRIVING
+from sumo_bridge.types import DRIVING, Controller
 
 EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
                    "collision", "collision_sumo", "collision_geometric", "mean_delay_s", "stuck",
@@ -78,9 +78,16 @@ def trajectory_rows(record: EpisodeRecord, length_m: float, width_m: float) -> l
     return rows
 
 
+_CONTROLLERS: dict[str, Controller] = {}
+"""This process's controllers: AIM and the optimal schedule precompute route geometry once, and every
+controller starts each episode afresh in `reset`."""
+
+
 def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
     """Run scenarios `indices` of the job in this process."""
-    controller = make_controller(job.controller)
+    if job.controller not in _CONTROLLERS:
+        _CONTROLLERS[job.controller] = make_controller(job.controller)
+    controller = _CONTROLLERS[job.controller]
     env = _env_for(job, controller.junction_type)
     out = []
     for index in indices:
