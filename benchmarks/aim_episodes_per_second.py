@@ -12,6 +12,7 @@ import argparse
 import time
 
 from aim.manager import AimController
+from experiments.process import settle_heap
 from sumo_bridge.controllers import Uncoordinated
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import run_episode
@@ -37,6 +38,7 @@ def main() -> None:
     sides = {"aim": AimController(), "uncoordinated": Uncoordinated()}
     for c in sides.values():
         timed(env, c, scenarios[:20])  # warm-up, and AIM's one-off coverage
+    settle_heap()  # as every simulate and generate worker does after its set-up
     totals = {name: [0.0, 0] for name in sides}
     size = max(1, len(scenarios) // args.rounds)
     for k in range(0, len(scenarios), size):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from experiments.process import settle_heap
 from sumo_bridge.controllers import Uncoordinated
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import run_episode
@@ -44,6 +45,7 @@ def main() -> None:
     env = IntersectionEnv(EnvConfig(end_on_collision=False))
     scenarios = [make_scenario("four_way", ScenarioConfig(), "test", 0, i) for i in range(args.episodes)]
     controlled(env, scenarios[:50])  # warm-up
+    settle_heap()  # as every simulate and generate worker does after its set-up
     # Alternating rounds: a change in machine load during the run hits both sides alike.
     totals = {"controlled": [0.0, 0], "free": [0.0, 0]}
     size = max(1, len(scenarios) // args.rounds)

@@ -19,6 +19,7 @@ from aim.manager import AimConfig, AimController
 from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, DatasetError, ShardData, verify_shard,
                         write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, resolved
+from experiments.process import settle_heap
 from experiments.registry import make_controller
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode, stacked_states
@@ -67,6 +68,7 @@ def _env(cfg: ExperimentConfig) -> IntersectionEnv:
     if key not in _ENVS:
         _ENVS.clear()
         _ENVS[key] = IntersectionEnv(cfg.env, "priority")
+        settle_heap()
     return _ENVS[key]
 
 

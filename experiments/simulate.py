@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from experiments.process import settle_heap
 from experiments.registry import make_controller
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
@@ -62,6 +63,7 @@ def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
     if key not in _ENVS:
         _ENVS.clear()
         _ENVS[key] = IntersectionEnv(job.env, junction_type, None if job.net_path is None else Path(job.net_path))
+        settle_heap()
     return _ENVS[key]
 
 

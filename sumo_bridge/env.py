@@ -128,7 +128,8 @@ class IntersectionEnv:
         """First step at which two footprints could touch; a departure makes it now."""
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
-        self.xy = [tuple(r.points_xy_m[0].tolist()) for r in routes]
+        self.x = [float(r.points_xy_m[0, 0]) for r in routes]
+        self.y = [float(r.points_xy_m[0, 1]) for r in routes]
         self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
         self._dest = tuple(tuple(r.destination_xy_m.tolist()) for r in routes)
         self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
@@ -187,7 +188,7 @@ class IntersectionEnv:
             if i is not None:
                 self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
                 self.route_pos[i] = self.vehicle_routes[i].length_m
-                self.xy[i] = self._dest[i]
+                self.x[i], self.y[i] = self._dest[i]
                 self.driving.remove(i)
                 self._left += 1
         for vid in departed:
@@ -218,10 +219,10 @@ class IntersectionEnv:
         driving = self.driving
         if not driving:
             return
-        ids, xy, speed, angle, route_pos, offset = (self.ids, self.xy, self.speed, self.angle, self.route_pos,
-                                                    self._odometer_offset)
-        for i, (p, v, a, odo) in zip(driving, self.session.read([ids[i] for i in driving])):
-            xy[i], speed[i], angle[i], route_pos[i] = p, v, a, offset[i] + odo
+        ids, xs, ys, speed, angle, route_pos, offset = (self.ids, self.x, self.y, self.speed, self.angle,
+                                                        self.route_pos, self._odometer_offset)
+        for i, ((x, y), v, a, odo) in zip(driving, self.session.read([ids[i] for i in driving])):
+            xs[i], ys[i], speed[i], angle[i], route_pos[i] = x, y, v, a, offset[i] + odo
 
     def _collisions(self, sumo_pairs: tuple[tuple[str, str], ...]) -> tuple[tuple[int, int], ...]:
         found: set[tuple[int, int]] = set()
@@ -235,7 +236,7 @@ class IntersectionEnv:
 
     def _geometric_collisions(self, found: set[tuple[int, int]]) -> None:
         v = self.cfg.vehicle
-        pairs, slack_m = candidate_pairs(self.driving, self.xy, v.length_m, v.width_m)
+        pairs, slack_m = candidate_pairs(self.driving, self.x, self.y, v.length_m, v.width_m)
         # Two fronts close in by at most 2 v_max dt a step, so the pairs now out of reach stay so for
         # this many steps; a pair within reach is looked at again next step.
         if pairs:
@@ -245,7 +246,8 @@ class IntersectionEnv:
         else:
             self._geometry_due = self.step_count + int(slack_m / (2 * self._top_speed_mps * self.cfg.dt_s))
         for i, j in pairs:
-            if rectangles_overlap((*self.xy[i], self.angle[i]), (*self.xy[j], self.angle[j]), v.length_m, v.width_m):
+            if rectangles_overlap((self.x[i], self.y[i], self.angle[i]), (self.x[j], self.y[j], self.angle[j]),
+                                  v.length_m, v.width_m):
                 found.add((i, j))
                 self.collision_geometric = True
 
@@ -264,7 +266,7 @@ class IntersectionEnv:
         return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9
 
     def observation(self) -> Observation:
-        return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.xy), tuple(self.speed),
+        return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.x), tuple(self.y), tuple(self.speed),
                            tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status))
 
     # ---- episode summary -----------------------------------------------------------------------

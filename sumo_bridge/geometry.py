@@ -77,7 +77,7 @@ def rectangle_distance(a: np.ndarray, b: np.ndarray) -> float:
     return best
 
 
-def candidate_pairs(indices: list[int], front_xy_m: list[tuple[float, float]], length_m: float,
+def candidate_pairs(indices: list[int], front_x_m: list[float], front_y_m: list[float], length_m: float,
                     width_m: float) -> tuple[list[tuple[int, int]], float]:
     """Pairs of `indices` whose front bumpers are close enough for their rectangles to touch, and the
     smallest amount by which any other pair's distance exceeds that reach [m] (inf if none).
@@ -87,12 +87,13 @@ def candidate_pairs(indices: list[int], front_xy_m: list[tuple[float, float]], l
     """
     reach = 2.0 * math.sqrt(length_m * length_m + width_m * width_m / 4)
     reach_sq = reach * reach
-    pts = [front_xy_m[i] for i in indices]
+    xs = [front_x_m[i] for i in indices]
+    ys = [front_y_m[i] for i in indices]
     out, nearest_sq = [], math.inf
-    for a in range(len(pts) - 1):
-        xi, yi = pts[a]
-        for b in range(a + 1, len(pts)):
-            dx, dy = xi - pts[b][0], yi - pts[b][1]
+    for a in range(len(xs) - 1):
+        xi, yi = xs[a], ys[a]
+        for b in range(a + 1, len(xs)):
+            dx, dy = xi - xs[b], yi - ys[b]
             d_sq = dx * dx + dy * dy
             if d_sq <= reach_sq:
                 out.append((indices[a], indices[b]))

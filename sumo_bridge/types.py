@@ -25,13 +25,15 @@ class Observation:
     steps of most controllers need only a few of them. Slots only: one is made every step.
     """
 
-    __slots__ = ("time_s", "xy", "speed", "angle", "dest", "route_pos", "status_codes", "_arrays")
+    __slots__ = ("time_s", "x", "y", "speed", "angle", "dest", "route_pos", "status_codes", "_arrays")
 
-    def __init__(self, time_s: float, xy: tuple, speed: tuple, angle: tuple, dest: tuple, route_pos: tuple,
-                 status_codes: tuple) -> None:
+    def __init__(self, time_s: float, x: tuple, y: tuple, speed: tuple, angle: tuple, dest: tuple,
+                 route_pos: tuple, status_codes: tuple) -> None:
         self.time_s = time_s
         """Episode time: 0 when the first vehicle enters [s]."""
-        self.xy, self.speed, self.angle, self.dest = xy, speed, angle, dest
+        # Flat tuples of floats: the garbage collector stops tracking those, and an episode keeps
+        # hundreds of observations alive.
+        self.x, self.y, self.speed, self.angle, self.dest = x, y, speed, angle, dest
         self.route_pos, self.status_codes = route_pos, status_codes
         self._arrays: dict[str, np.ndarray] | None = None
 
@@ -45,7 +47,7 @@ class Observation:
     def _make_state(self) -> np.ndarray:
         a = np.radians(np.asarray(self.angle, dtype=float))
         heading = np.arctan2(np.cos(a), np.sin(a))
-        return np.column_stack([np.asarray(self.xy, dtype=float).reshape(-1, 2), self.speed, heading,
+        return np.column_stack([self.x, self.y, self.speed, heading,
                                 np.asarray(self.dest, dtype=float).reshape(-1, 2)])
 
     @property

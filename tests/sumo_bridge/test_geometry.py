@@ -38,7 +38,7 @@ def test_plain_python_test_agrees_with_numpy_and_prefilter_misses_nothing():
         numpy_hit = bool(overlapping_pairs(footprint_corners(front, angle, L, W)))
         py_hit = rectangles_overlap((*front[0], angle[0]), (*front[1], angle[1]), L, W)
         assert numpy_hit == py_hit
-        pairs, slack = candidate_pairs([0, 1], [tuple(front[0]), tuple(front[1])], L, W)
+        pairs, slack = candidate_pairs([0, 1], list(front[:, 0]), list(front[:, 1]), L, W)
         if numpy_hit:
             assert pairs == [(0, 1)]
         else:
