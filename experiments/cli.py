@@ -54,6 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", type=Path, default=None, help="dataset folder (default: the config's)")
     gen.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr = sub.add_parser("train", help="train the Decision Transformer of an experiment file")
+    tr.add_argument("--config", type=Path, required=True, help="experiment YAML file")
+    tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
+    tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -151,7 +156,22 @@ def cmd_generate(args: argparse.Namespace) -> None:
           f"({total / seconds:.1f} episodes/s counting shards already there)")
 
 
-COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate}
+def cmd_train(args: argparse.Namespace) -> None:
+    from dataclasses import asdict
+
+    from dt.train import train
+
+    cfg = load_experiment(args.config)
+    data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
+    out = args.out if args.out is not None else Path("runs") / cfg.name
+    start = time.perf_counter()
+    info = train(cfg.model, cfg.train, data, out, {"model": asdict(cfg.model), "train": asdict(cfg.train)},
+                 progress=not args.no_progress)
+    print(f"model in {out / 'checkpoint'} after {info['iterations_done']} iterations; "
+          f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
+
+
+COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate, "train": cmd_train}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -14,6 +14,8 @@ from typing import Any
 import yaml
 
 from aim.manager import AimConfig
+from dt.model import DTConfig
+from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig
@@ -53,8 +55,13 @@ class ExperimentConfig:
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     aim: AimConfig = field(default_factory=AimConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    model: DTConfig = field(default_factory=DTConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self) -> None:
+        if self.model.n_slots != self.scenario.n_vehicles:
+            raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
+                              f"({self.scenario.n_vehicles})")
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")

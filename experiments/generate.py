@@ -153,6 +153,8 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
            "format_version": FORMAT_VERSION}
     run["config"]["dataset"].pop("out_dir")  # where it lives, and the file's name, are not what it is
     run["config"].pop("name")
+    run["config"].pop("model")  # how a dataset will be learnt from is not part of it either
+    run["config"].pop("train")
     try:
         _lock(run, out)
     except OSError as exc:

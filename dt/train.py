@@ -1,0 +1,287 @@
+"""Offline training of the Decision Transformer on a dataset from `intersect generate`.
+
+A run folder holds `checkpoint/` (weights and optimiser state in safetensors, everything else in
+JSON: no pickle, so a checkpoint from someone else cannot run code), `loss.csv` and `loss.png`. A
+checkpoint is written at the end of every iteration; rerunning the same command resumes from it, and
+with the same seed ends with the same weights as a run that was never interrupted.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from dt.dataset import Dataset
+from dt.model import DecisionTransformer, DTConfig, state_features
+from sumo_bridge.errors import ConfigError, SimulationError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation; the paper trains 50 iterations x 10,000 steps."""
+
+    iterations: int = 10
+    steps_per_iteration: int = 500
+    batch_size: int = 64
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 500
+    grad_clip: float = 0.25
+    seed: int = 0
+    return_scale: float = 1000.0
+    """Returns-to-go are divided by this before they enter the model."""
+    device: str = "auto"
+    """'auto' (CUDA with bf16 autocast when present, else CPU), 'cpu' or 'cuda'."""
+    torch_threads: int = 0
+    """CPU threads for torch; 0 leaves torch's default."""
+    normalisation_episodes: int = 2000
+    """State statistics come from the first this-many episodes of the dataset."""
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "steps_per_iteration", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.learning_rate <= 0 or self.return_scale <= 0 or self.grad_clip <= 0:
+            raise ConfigError("train.learning_rate, train.return_scale and train.grad_clip must be > 0")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"train.device must be auto, cpu or cuda, got '{self.device}'")
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("train.device is 'cuda' but no CUDA device is available")
+    return torch.device("cuda" if name in ("auto", "cuda") and torch.cuda.is_available() else "cpu")
+
+
+@dataclass
+class Normaliser:
+    """State feature statistics and the return scale, saved with the model."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    return_scale: float
+    target_return: float
+    """Mean return of the training episodes: the default initial return-to-go of a rollout."""
+
+    @classmethod
+    def from_dataset(cls, data: Dataset, episodes: int, return_scale: float) -> Normaliser:
+        feats, returns = [], []
+        for i in range(min(episodes, data.n_episodes)):
+            ep = data.episode(i)
+            feats.append(state_features(torch.from_numpy(ep["states"]), torch.from_numpy(ep["status"])).numpy())
+        for shard in data.shards:
+            returns.append(np.asarray(shard["episodes"]["return"]))
+        x = np.concatenate(feats)
+        std = x.std(axis=0)
+        return cls(x.mean(axis=0), np.where(std < 1e-6, 1.0, std), return_scale, float(np.concatenate(returns).mean()))
+
+    def states(self, feats: torch.Tensor) -> torch.Tensor:
+        return (feats - torch.as_tensor(self.mean, dtype=feats.dtype, device=feats.device)) / torch.as_tensor(
+            self.std, dtype=feats.dtype, device=feats.device)
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist(), "return_scale": self.return_scale,
+                "target_return": self.target_return}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Normaliser:
+        return cls(np.asarray(d["mean"]), np.asarray(d["std"]), d["return_scale"], d["target_return"])
+
+
+def batch_tensors(batch: dict, norm: Normaliser, device: torch.device) -> tuple[torch.Tensor, ...]:
+    feats = state_features(torch.from_numpy(batch["states"]), torch.from_numpy(batch["status"]))
+    states = norm.states(feats).to(device)
+    returns = torch.from_numpy(batch["rtg"]).unsqueeze(-1).to(device) / norm.return_scale
+    actions = torch.from_numpy(batch["actions"]).to(device)
+    timesteps = torch.from_numpy(batch["timesteps"]).long().to(device)
+    mask = torch.from_numpy(batch["mask"]).to(device)
+    return returns, states, actions, timesteps, mask
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over real (unpadded) steps only."""
+    err = ((pred - target) ** 2).mean(dim=-1)
+    return (err * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------------
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    state = opt.state_dict()
+    tensors, meta = {}, {"param_groups": state["param_groups"], "scalars": {}}
+    for pid, st in state["state"].items():
+        for key, value in st.items():
+            if torch.is_tensor(value):
+                tensors[f"{pid}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                meta["scalars"][f"{pid}.{key}"] = value
+    return tensors, meta
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    state: dict[int, dict] = {}
+    for name, value in tensors.items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    for name, value in meta["scalars"].items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_checkpoint(folder: Path, model: DecisionTransformer, opt: torch.optim.Optimizer, sched, info: dict,
+                    rng: np.random.Generator, losses: list[tuple[int, int, float, float]]) -> None:
+    """Write the checkpoint (with the losses so far) to a temporary folder, then swap it in."""
+    tmp, old = folder.with_name(folder.name + ".tmp"), folder.with_name(folder.name + ".old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "model.safetensors")
+    tensors, meta = _optimizer_tensors(opt)
+    tensors["torch_rng"] = torch.get_rng_state()
+    save_file(tensors, tmp / "optimizer.safetensors")
+    meta.update(scheduler=sched.state_dict(), numpy_rng=rng.bit_generator.state)
+    (tmp / "training.json").write_text(json.dumps(meta, indent=1, default=_jsonable))
+    (tmp / "model.json").write_text(json.dumps(info, indent=1, sort_keys=True))
+    write_losses(tmp, losses)
+    if folder.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(folder, old)
+    os.replace(tmp, folder)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _jsonable(value):
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    raise TypeError(f"cannot store {type(value).__name__} in a checkpoint")
+
+
+def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[DecisionTransformer, Normaliser, dict]:
+    """A trained model (eval mode), its normaliser and its info, from a run or checkpoint folder."""
+    path = Path(path)
+    folder = path / "checkpoint" if (path / "checkpoint").is_dir() else path
+    info_file = folder / "model.json"
+    if not info_file.is_file():
+        raise ConfigError(f"no trained model at {path} (model.json missing)")
+    try:
+        info = json.loads(info_file.read_text())
+        model = DecisionTransformer(DTConfig(**info["model"]))
+        model.load_state_dict(load_file(folder / "model.safetensors"))
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:
+        raise SimulationError(f"model at {folder} cannot be loaded: {exc}") from exc
+    return model.to(device).eval(), Normaliser.from_json(info["normaliser"]), info
+
+
+# ---- the loop --------------------------------------------------------------------------------------------
+def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, resolved_config: dict,
+          progress: bool = True) -> dict:
+    """Train (or resume training) into `out`; returns the final model info."""
+    data = Dataset(data_dir)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    device = pick_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = DecisionTransformer(model_cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, cfg.warmup_steps)))
+    out.mkdir(parents=True, exist_ok=True)
+    ck = out / "checkpoint"
+    losses: list[tuple[int, int, float, float]] = []
+    start_iteration = 0
+    if (ck / "model.json").is_file():
+        start_iteration, losses, norm = _resume(ck, out, model, opt, sched, rng, resolved_config, data)
+        if start_iteration >= cfg.iterations:
+            return json.loads((ck / "model.json").read_text())
+    else:
+        norm = Normaliser.from_dataset(data, cfg.normalisation_episodes, cfg.return_scale)
+    info = {"model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
+            "dataset": str(data_dir), "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast(
+        "cpu", enabled=False)
+    total = cfg.iterations * cfg.steps_per_iteration
+    bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step", disable=not progress,
+               desc="train")
+    model.train()
+    for iteration in range(start_iteration, cfg.iterations):
+        for _ in range(cfg.steps_per_iteration):
+            returns, states, actions, timesteps, mask = batch_tensors(
+                data.windows(model_cfg.context_k, cfg.batch_size, rng), norm, device)
+            with autocast:
+                pred = model(returns, states, actions, timesteps)
+            loss = masked_mse(pred.float(), actions, mask)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            losses.append((len(losses) + 1, iteration, loss.item(), float(sched.get_last_lr()[0])))
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses[-1][2]:.4f}")
+        info["iterations_done"] = iteration + 1
+        save_checkpoint(ck, model, opt, sched, info, rng, losses)
+        write_losses(out, losses)
+    bar.close()
+    plot_losses(out, losses)
+    return info
+
+
+def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, data: Dataset):
+    info = json.loads((ck / "model.json").read_text())
+    if info["config"] != resolved_config:
+        differ = sorted(k for k in set(info["config"]) | set(resolved_config)
+                        if info["config"].get(k) != resolved_config.get(k))
+        raise ConfigError(f"{out} holds a training run with a different config (differs in: {', '.join(differ)}); "
+                          f"choose another --out or remove it")
+    if info["dataset_checksums"] != [s["checksum"] for s in data.manifest["shards"]]:
+        raise ConfigError(f"{out} was trained on a different dataset; choose another --out or remove it")
+    model.load_state_dict(load_file(ck / "model.safetensors"))
+    tensors = load_file(ck / "optimizer.safetensors")
+    torch.set_rng_state(tensors.pop("torch_rng"))
+    meta = json.loads((ck / "training.json").read_text())
+    _load_optimizer(opt, tensors, meta)
+    sched.load_state_dict(meta["scheduler"])
+    rng.bit_generator.state = meta["numpy_rng"]
+    return info["iterations_done"], read_losses(ck), Normaliser.from_json(info["normaliser"])
+
+
+def write_losses(out: Path, losses: list[tuple[int, int, float, float]]) -> None:
+    tmp = out / ".loss.csv.tmp"
+    with open(tmp, "w") as fh:
+        fh.write("step,iteration,loss,learning_rate\n")
+        fh.writelines(f"{s},{i},{loss!r},{lr!r}\n" for s, i, loss, lr in losses)
+    os.replace(tmp, out / "loss.csv")
+
+
+def read_losses(out: Path) -> list[tuple[int, int, float, float]]:
+    path = out / "loss.csv"
+    if not path.is_file():
+        return []
+    rows = path.read_text().splitlines()[1:]
+    return [(int(a), int(b), float(c), float(d)) for a, b, c, d in (r.split(",") for r in rows)]
+
+
+def plot_losses(out: Path, losses: list[tuple[int, int, float, float]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = [s for s, *_ in losses]
+    ax.plot(steps, [loss for _, _, loss, _ in losses], lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("action MSE [(m/s²)²]")
+    ax.set_title("Decision Transformer training loss")
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=120)
+    plt.close(fig)

@@ -1,0 +1,103 @@
+"""Training runs: checkpoints without pickle, exact resume, refusing another config."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dt.train import load_model
+from experiments.config import load_experiment
+from experiments.generate import generate
+
+pytestmark = pytest.mark.sumo
+
+TRAIN = """
+dataset:
+  shard_episodes: 10
+train:
+  iterations: 3
+  steps_per_iteration: 15
+  batch_size: 8
+  warmup_steps: 5
+  torch_threads: 1
+model:
+  context_k: 6
+  n_layer: 1
+  n_head: 2
+  n_embd: 16
+"""
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("train")
+    cfg = folder / "t.yaml"
+    cfg.write_text(TRAIN)
+    data = folder / "data"
+    generate(load_experiment(cfg), data, episodes=12, workers=1, progress=False)
+    return cfg, data
+
+
+def intersect(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_train_writes_a_loadable_checkpoint_and_a_loss_curve(setup, tmp_path):
+    cfg, data = setup
+    out = tmp_path / "run"
+    done = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert (out / "loss.png").stat().st_size > 1000
+    rows = (out / "loss.csv").read_text().splitlines()
+    assert rows[0] == "step,iteration,loss,learning_rate" and len(rows) == 1 + 45
+    model, norm, info = load_model(out)
+    stored = load_file(out / "checkpoint" / "model.safetensors")
+    assert all(torch.equal(stored[k], v) for k, v in model.state_dict().items())
+    assert info["iterations_done"] == 3 and norm.return_scale == 1000.0 and norm.target_return > 0
+    assert not list(out.rglob("*.pt")) and not list(out.rglob("*.pkl"))
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
+    cfg, data = setup
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(whole),
+                     "--no-progress").returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "train", "--config", str(cfg), "--dataset",
+                             str(data), "--out", str(cut), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "checkpoint" / "model.json").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    again = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut), "--no-progress")
+    assert again.returncode == 0, again.stderr
+    a = load_file(whole / "checkpoint" / "model.safetensors")
+    b = load_file(cut / "checkpoint" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (whole / "loss.csv").read_text() == (cut / "loss.csv").read_text()
+
+
+def test_resuming_with_another_config_is_refused(setup, tmp_path):
+    cfg, data = setup
+    out = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
+                     "--no-progress").returncode == 0
+    other = tmp_path / "other.yaml"
+    other.write_text(TRAIN.replace("n_embd: 16", "n_embd: 32"))
+    done = intersect("train", "--config", str(other), "--dataset", str(data), "--out", str(out), "--no-progress")
+    assert done.returncode == 2 and "different config" in done.stderr and "model" in done.stderr
+
+
+def test_a_missing_dataset_is_one_line(setup, tmp_path):
+    cfg, _ = setup
+    done = intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "none"), "--no-progress",
+                     "--out", str(tmp_path / "run"))
+    assert done.returncode == 2 and "manifest.json missing" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
