@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--controller", required=True, help=f"one of {', '.join(CONTROLLERS)}")
     sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
     sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
+    sim.add_argument("--model", default=None, help="trained model folder, for --controller dt")
+    sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
     _common(sim)
     base = sub.add_parser("baselines", help="every baseline on both networks: episodes.csv, summary.csv")
     _common(base)
@@ -73,11 +75,12 @@ def prepare_out_dir(path: Path) -> Path:
 
 
 def _job(args: argparse.Namespace, network: str, controller: str, trajectories: bool = False,
-         net_file: str | None = None) -> SimulateJob:
+         net_file: str | None = None, model: str | None = None) -> SimulateJob:
     env = EnvConfig(network=network)
     scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
     return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
-                       env=env, scenario=scen, trajectories=trajectories, net_path=net_file)
+                       env=env, scenario=scen, trajectories=trajectories, net_path=net_file, model_path=model,
+                       batch=getattr(args, "batch", 100))
 
 
 def _validate(args: argparse.Namespace) -> None:
@@ -92,7 +95,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     _validate(args)
     if args.net_file is not None and not Path(args.net_file).is_file():
         raise ConfigError(f"net file not found: {args.net_file}")
-    job = _job(args, args.network, args.controller, args.trajectories, args.net_file)
+    job = _job(args, args.network, args.controller, args.trajectories, args.net_file, args.model)
     out = prepare_out_dir(args.out)
     episodes, trajectories = simulate(job, args.workers or default_workers(), progress=not args.no_progress)
     if trajectories is not None:

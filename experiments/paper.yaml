@@ -9,3 +9,16 @@ dataset:
   collision_free_per_combination: 500
   collision_share: 0.10
   seed: 0
+model:
+  context_k: 30
+  n_layer: 12
+  n_head: 8
+  n_embd: 128
+  dropout: 0.1
+train:
+  iterations: 50
+  steps_per_iteration: 10000
+  batch_size: 64
+  learning_rate: 0.0001
+  warmup_steps: 10000
+  seed: 0

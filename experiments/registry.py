@@ -22,7 +22,14 @@ BASELINES: tuple[str, ...] = tuple(CONTROLLERS)
 """The controllers the main job compares."""
 
 
-def make_controller(name: str) -> Controller:
+def make_controller(name: str, model_path: str | None = None) -> Controller:
+    """A controller by name; 'dt' needs the folder of a trained model."""
+    if name == "dt":
+        if model_path is None:
+            raise ConfigError("controller 'dt' needs --model PATH (a training run or checkpoint folder)")
+        from dt.policy import DTController
+
+        return DTController(model_path)
     if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
+        raise ConfigError(f"unknown controller '{name}' (known: {', '.join([*CONTROLLERS, 'dt'])})")
     return CONTROLLERS[name]()

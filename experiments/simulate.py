@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from experiments.process import settle_heap
 from experiments.registry import make_controller
+from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError, SimulationError
@@ -45,24 +46,40 @@ class SimulateJob:
     trajectories: bool = False
     net_path: str | None = None
     """A user's net to run on instead of the built one."""
+    model_path: str | None = None
+    """Trained model for the 'dt' controller."""
+    batch: int = 100
+    """Episodes the 'dt' controller plays at once, one forward pass for all (a tiled net in one SUMO)."""
 
     def __post_init__(self) -> None:
-        make_controller(self.controller)
+        make_controller(self.controller, self.model_path)
         if self.scenarios < 1:
             raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.batch < 1:
+            raise ConfigError(f"batch must be >= 1, got {self.batch}")
 
 
-_ENVS: dict[tuple, IntersectionEnv] = {}
-"""This process's environment per (config, junction type, net); libsumo holds one simulation per process."""
+_ENVS: dict[tuple, IntersectionEnv | TiledEnvs] = {}
+"""This process's environment (a single one, or the tiled ones of batched rollouts); libsumo holds one
+simulation per process, so making another replaces it."""
 
 
 def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
-    key = (job.env, junction_type, job.net_path)
+    key = ("single", job.env, junction_type, job.net_path)
     if key not in _ENVS:
         _ENVS.clear()
         _ENVS[key] = IntersectionEnv(job.env, junction_type, None if job.net_path is None else Path(job.net_path))
+        settle_heap()
+    return _ENVS[key]
+
+
+def _tiled_for(job: SimulateJob) -> TiledEnvs:
+    key = ("tiled", job.env, job.batch)
+    if key not in _ENVS:
+        _ENVS.clear()
+        _ENVS[key] = TiledEnvs(job.env, job.batch)
         settle_heap()
     return _ENVS[key]
 
@@ -87,14 +104,20 @@ controller starts each episode afresh in `reset`."""
 
 def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
     """Run scenarios `indices` of the job in this process."""
-    if job.controller not in _CONTROLLERS:
-        _CONTROLLERS[job.controller] = make_controller(job.controller)
-    controller = _CONTROLLERS[job.controller]
-    env = _env_for(job, controller.junction_type)
+    scenarios = [make_scenario(job.env.network, job.scenario, job.stream, job.seed, i) for i in indices]
+    if job.controller == "dt":
+        from dt.policy import BatchedDT
+
+        records = run_batched(_tiled_for(job), BatchedDT(job.model_path), scenarios)
+    else:
+        key = f"{job.controller}:{job.model_path}"
+        if key not in _CONTROLLERS:
+            _CONTROLLERS[key] = make_controller(job.controller, job.model_path)
+        controller = _CONTROLLERS[key]
+        env = _env_for(job, controller.junction_type)
+        records = [run_episode(env, controller, s) for s in scenarios]
     out = []
-    for index in indices:
-        scenario = make_scenario(job.env.network, job.scenario, job.stream, job.seed, index)
-        record = run_episode(env, controller, scenario)
+    for index, record in zip(indices, records):
         row = {"scenario": index, "network": job.env.network, "controller": job.controller,
                "vehicles": job.scenario.n_vehicles, "seed": job.seed, "stream": job.stream, **record.metrics}
         traj = trajectory_rows(record, job.env.vehicle.length_m, job.env.vehicle.width_m) if job.trajectories else []
@@ -102,8 +125,11 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
     return out
 
 
-def _chunks(n: int, workers: int) -> list[list[int]]:
-    size = max(1, min(25, n // (workers * 4) or 1))
+def _chunks(job: SimulateJob, workers: int) -> list[list[int]]:
+    """Scenario indices per task. A 'dt' task is one batch: fixed by `batch`, not by the workers, so the
+    episodes played together (and so the results) do not depend on the number of workers."""
+    n = job.scenarios
+    size = job.batch if job.controller == "dt" else max(1, min(25, n // (workers * 4) or 1))
     return [list(range(k, min(k + size, n))) for k in range(0, n, size)]
 
 
@@ -115,7 +141,7 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True) -> tuple
     """Episodes table (one row per scenario) and, if asked, the trajectories table."""
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    chunks = _chunks(job.scenarios, workers)
+    chunks = _chunks(job, workers)
     bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}", disable=not progress,
                leave=False)
     results: list[tuple[dict, list[tuple]]] = []

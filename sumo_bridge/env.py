@@ -14,10 +14,10 @@ import numpy as np
 
 from sumo_bridge.errors import ConfigError, InsertionError
 from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
-from sumo_bridge.netbuild import JUNCTION_TYPES, net_file
+from sumo_bridge.netbuild import JUNCTION_TYPES, copy_offset_m, copy_prefix, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
 from sumo_bridge.scenarios import Scenario, check_network
-from sumo_bridge.session import INSERT_OFFSET_M, SumoSession, VehicleType
+from sumo_bridge.session import INSERT_OFFSET_M, StepEvents, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
 
@@ -74,39 +74,56 @@ def free_flow_steps(route_pos_m: float, speed_mps: float, route: RoutePath, cfg:
 class IntersectionEnv:
     """Episodes of one network and junction type on this process's SUMO session."""
 
-    def __init__(self, cfg: EnvConfig, junction_type: str = "priority", net_path: Path | None = None) -> None:
-        """`net_path` replaces the built net with a user's net of the same layout (edge ids `A_in`, `A_out`)."""
+    def __init__(self, cfg: EnvConfig, junction_type: str = "priority", net_path: Path | None = None,
+                 copy: int = 0, copies: int = 1, session: SumoSession | None = None) -> None:
+        """`net_path` replaces the built net with a user's net of the same layout (edge ids `A_in`, `A_out`).
+
+        With `copies` > 1 this env plays its episodes on copy `copy` of a tiled net, in a `session`
+        shared with the envs of the other copies (see `step_together`); positions it reports are
+        relative to its copy's centre, as on the single net.
+        """
         if junction_type not in JUNCTION_TYPES:
             raise ConfigError(f"unknown junction type '{junction_type}' (known: {', '.join(JUNCTION_TYPES)})")
         self.cfg = cfg
         self.junction_type = junction_type
-        path = net_file(cfg.network, junction_type) if net_path is None else Path(net_path)
-        self.session = SumoSession(path, cfg.dt_s, cfg.vehicle)
-        self.routes: dict[str, RoutePath] = load_routes(path, cfg.network)
+        self.copies = copies
+        self._prefix = copy_prefix(copy, copies)
+        self._origin = copy_offset_m(copy, copies)
+        path = net_file(cfg.network, junction_type, copies=copies) if net_path is None else Path(net_path)
+        self.session = SumoSession(path, cfg.dt_s, cfg.vehicle) if session is None else session
+        self.routes: dict[str, RoutePath] = load_routes(path, cfg.network, self._prefix)
         for r in self.routes.values():
             self.session.add_route(r.route_id, r.edges)
 
     # ---- episode start -------------------------------------------------------------------------
     def reset(self, scenario: Scenario, drive: bool = True) -> Observation:
         """Start an episode; with `drive` the caller sets every speed, else SUMO's own rules do."""
+        self.begin(scenario, drive)
+        return self.absorb(self.session.step()).obs
+
+    def begin(self, scenario: Scenario, drive: bool = True) -> None:
+        """Schedule an episode; its first observation comes with the next simulation step."""
         if scenario.network != self.cfg.network:
             raise ConfigError(f"scenario is for {scenario.network}, the env runs {self.cfg.network}")
-        if drive:
+        if self.copies > 1:
+            if not drive:
+                raise ConfigError("SUMO's own rules need a simulation of their own, not a tiled net")
+            for vid in getattr(self, "ids", []):
+                self.session.remove(vid)
+        elif drive:
             self.session.clear()
         else:
             self.session.reload()
         self.drive = drive
         self.schedule(scenario)
-        n = len(scenario.vehicles)
-        self._init_state(n)
+        self._init_state(len(scenario.vehicles))
         self.step_count = -1
-        return self._advance().obs
 
     def schedule(self, scenario: Scenario) -> None:
         """Add the scenario's vehicles to the simulation, each at its entry step from now."""
         self.scenario = scenario
         # Ids depend on the slot alone: SUMO breaks some ties by vehicle id, so results must not see history.
-        self.ids = [f"v{i:02d}" for i in range(len(scenario.vehicles))]
+        self.ids = [f"{self._prefix}v{i:02d}" for i in range(len(scenario.vehicles))]
         self._index = {vid: i for i, vid in enumerate(self.ids)}
         self.vehicle_routes = tuple(self.routes[route_id(v.origin, v.destination)] for v in scenario.vehicles)
         self.entry_steps = [round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles]
@@ -128,10 +145,11 @@ class IntersectionEnv:
         """First step at which two footprints could touch; a departure makes it now."""
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
-        self.x = [float(r.points_xy_m[0, 0]) for r in routes]
-        self.y = [float(r.points_xy_m[0, 1]) for r in routes]
+        ox, oy = self._origin
+        self.x = [float(r.points_xy_m[0, 0]) - ox for r in routes]
+        self.y = [float(r.points_xy_m[0, 1]) - oy for r in routes]
         self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
-        self._dest = tuple(tuple(r.destination_xy_m.tolist()) for r in routes)
+        self._dest = tuple((float(r.destination_xy_m[0]) - ox, float(r.destination_xy_m[1]) - oy) for r in routes)
         self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
         self._odometer_offset = [0.0] * n
         self.depart_step = [-1] * n
@@ -151,12 +169,16 @@ class IntersectionEnv:
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:
         """Advance one step; `accel_mps2` (n,) is required when driving and ignored otherwise."""
+        self.apply(accel_mps2)
+        return self.absorb(self.session.step())
+
+    def apply(self, accel_mps2: np.ndarray | None) -> None:
+        """Command the speeds of the coming step."""
         if self.drive:
             accel = accel_mps2.tolist() if isinstance(accel_mps2, np.ndarray) else accel_mps2
             if accel is None or len(accel) != len(self.speed):
                 raise ValueError(f"need {len(self.speed)} accelerations, got {accel_mps2!r}")
             self._apply(accel)
-        return self._advance()
 
     def _apply(self, accel_mps2: list[float]) -> None:
         lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
@@ -170,8 +192,9 @@ class IntersectionEnv:
         if ids:
             self.session.set_speeds(ids, speeds)
 
-    def _advance(self) -> StepResult:
-        departed, arrived, collisions = self.session.step()
+    def absorb(self, events: StepEvents) -> StepResult:
+        """Take in what the simulation step did to this env's vehicles (others' are ignored)."""
+        departed, arrived, collisions = events
         self.step_count += 1
         if departed or arrived:
             self._register(departed, arrived)
@@ -180,7 +203,8 @@ class IntersectionEnv:
         self._observe()
         pairs = self._collisions(collisions)
         terminated = self._left == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
-        return StepResult(self.observation(), self._reward(pairs), terminated, self._truncated(), pairs)
+        reward = self._reward(pairs)
+        return StepResult(self.observation(reward), reward, terminated, self._truncated(), pairs)
 
     def _register(self, departed: tuple[str, ...], arrived: tuple[str, ...]) -> None:
         for vid in arrived:
@@ -221,8 +245,9 @@ class IntersectionEnv:
             return
         ids, xs, ys, speed, angle, route_pos, offset = (self.ids, self.x, self.y, self.speed, self.angle,
                                                         self.route_pos, self._odometer_offset)
+        ox, oy = self._origin
         for i, ((x, y), v, a, odo) in zip(driving, self.session.read([ids[i] for i in driving])):
-            xs[i], ys[i], speed[i], angle[i], route_pos[i] = x, y, v, a, offset[i] + odo
+            xs[i], ys[i], speed[i], angle[i], route_pos[i] = x - ox, y - oy, v, a, offset[i] + odo
 
     def _collisions(self, sumo_pairs: tuple[tuple[str, str], ...]) -> tuple[tuple[int, int], ...]:
         found: set[tuple[int, int]] = set()
@@ -265,9 +290,9 @@ class IntersectionEnv:
     def _truncated(self) -> bool:
         return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9
 
-    def observation(self) -> Observation:
+    def observation(self, reward: float = 0.0) -> Observation:
         return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.x), tuple(self.y), tuple(self.speed),
-                           tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status))
+                           tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status), reward)
 
     # ---- episode summary -----------------------------------------------------------------------
     def delays_s(self) -> np.ndarray:

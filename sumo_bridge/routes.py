@@ -78,9 +78,9 @@ def _lane_chain(net, from_edge: str, to_edge: str) -> list:
     return chain
 
 
-def _route_path(net, network: str, origin: str, destination: str) -> RoutePath:
+def _route_path(net, network: str, origin: str, destination: str, prefix: str) -> RoutePath:
     spec = NETWORKS[network]
-    lanes = _lane_chain(net, spec.incoming_edge(origin), spec.outgoing_edge(destination))
+    lanes = _lane_chain(net, prefix + spec.incoming_edge(origin), prefix + spec.outgoing_edge(destination))
     starts, pts_s, pts_xy = [], [], []
     offset = 0.0
     for lane in lanes:
@@ -93,16 +93,17 @@ def _route_path(net, network: str, origin: str, destination: str) -> RoutePath:
         pts_xy.extend(shape[first:])
         offset += lane.getLength()
     return RoutePath(
-        route_id=route_id(origin, destination), origin=origin, destination=destination,
-        edges=(spec.incoming_edge(origin), spec.outgoing_edge(destination)),
+        route_id=prefix + route_id(origin, destination), origin=origin, destination=destination,
+        edges=(prefix + spec.incoming_edge(origin), prefix + spec.outgoing_edge(destination)),
         lanes=tuple(lane.getID() for lane in lanes), lane_start_m=np.asarray(starts),
         points_s_m=np.asarray(pts_s), points_xy_m=np.asarray(pts_xy), length_m=float(offset),
         box_entry_m=float(starts[1]), box_exit_m=float(starts[-1]),
     )
 
 
-def load_routes(net_path: Path, network: str) -> dict[str, RoutePath]:
-    """Every route (origin arm to a different destination arm) of a built net, by route id."""
+def load_routes(net_path: Path, network: str, prefix: str = "") -> dict[str, RoutePath]:
+    """Every route (origin arm to a different destination arm) of a built net, by route id without the
+    prefix; `prefix` picks one copy of a tiled net (its routes' ids and edges carry it)."""
     import sumolib  # only sumo_bridge reads nets
 
     if not Path(net_path).is_file():
@@ -110,7 +111,7 @@ def load_routes(net_path: Path, network: str) -> dict[str, RoutePath]:
     try:
         net = sumolib.net.readNet(str(net_path), withInternal=True)
         arms = NETWORKS[network].arms
-        return {route_id(o, d): _route_path(net, network, o, d) for o in arms for d in arms if o != d}
+        return {route_id(o, d): _route_path(net, network, o, d, prefix) for o in arms for d in arms if o != d}
     except NetworkError:
         raise
     except Exception as exc:  # sumolib raises SAX and key errors for a net it cannot read

@@ -1,0 +1,24 @@
+# The CPU default: a Decision Transformer small enough to train on 2 cores in about 20 minutes.
+# Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
+env:
+  network: four_way
+scenario:
+  n_vehicles: 5
+dataset:
+  out_dir: datasets/dt_cpu
+  collision_free_per_combination: 20
+  collision_share: 0.10
+  seed: 0
+model:
+  context_k: 20
+  n_layer: 3
+  n_head: 8
+  n_embd: 128
+  dropout: 0.1
+train:
+  iterations: 10
+  steps_per_iteration: 500
+  batch_size: 64
+  learning_rate: 0.0001
+  warmup_steps: 500
+  seed: 0

@@ -1,0 +1,62 @@
+"""Train a tiny model, then drive SUMO with it through the CLI: the whole path end to end."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from experiments.config import load_experiment
+from experiments.generate import generate
+
+pytestmark = pytest.mark.sumo
+
+CONFIG = """
+dataset:
+  shard_episodes: 10
+train:
+  iterations: 1
+  steps_per_iteration: 30
+  batch_size: 8
+  warmup_steps: 5
+  torch_threads: 1
+model:
+  context_k: 6
+  n_layer: 1
+  n_head: 2
+  n_embd: 16
+"""
+
+
+def intersect(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_train_then_simulate_end_to_end(tmp_path):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(CONFIG)
+    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
+    run = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
+                     "--no-progress").returncode == 0
+    outs = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"sim{workers}"
+        done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "6", "--batch", "3",
+                         "--workers", workers, "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        outs.append((out / "episodes.csv").read_bytes())
+    episodes = pd.read_csv(tmp_path / "sim1" / "episodes.csv")
+    assert len(episodes) == 6 and (episodes["controller"] == "dt").all()
+    assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
+    assert outs[0] == outs[1]  # a batch is fixed by --batch, so results do not depend on the workers
+
+
+def test_dt_without_a_model_is_one_line(tmp_path):
+    done = intersect("simulate", "--controller", "dt", "--scenarios", "2", "--out", str(tmp_path), "--no-progress")
+    assert done.returncode == 2 and "needs --model" in done.stderr
+    done = intersect("simulate", "--controller", "dt", "--model", str(tmp_path / "none"), "--scenarios", "2",
+                     "--out", str(tmp_path), "--no-progress")
+    assert done.returncode == 2 and "no trained model" in done.stderr
