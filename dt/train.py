@@ -276,8 +276,14 @@ def plot_losses(out: Path, losses: list[tuple[int, int, float, float]]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    steps = [s for s, *_ in losses]
-    ax.plot(steps, [loss for _, _, loss, _ in losses], lw=0.8)
+    steps = np.array([s for s, *_ in losses])
+    values = np.array([loss for _, _, loss, _ in losses])
+    ax.plot(steps, values, lw=0.5, alpha=0.4, label="per step")
+    width = max(1, len(values) // 50)
+    if len(values) >= width:
+        smooth = np.convolve(values, np.ones(width) / width, mode="valid")
+        ax.plot(steps[width - 1:], smooth, lw=1.5, label=f"mean of {width} steps")
+    ax.legend()
     ax.set_yscale("log")
     ax.set_xlabel("training step")
     ax.set_ylabel("action MSE [(m/s²)²]")

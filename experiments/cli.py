@@ -42,11 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sim = sub.add_parser("simulate", help="run one controller on many scenarios, write episodes.csv")
     sim.add_argument("--network", default="four_way", help=f"one of {', '.join(NETWORKS)}")
-    sim.add_argument("--controller", required=True, help=f"one of {', '.join(CONTROLLERS)}")
+    sim.add_argument("--controller", required=True, help=f"one of {', '.join([*CONTROLLERS, 'dt'])}")
     sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
     sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
     sim.add_argument("--model", default=None, help="trained model folder, for --controller dt")
     sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
+    sim.add_argument("--target-return", type=float, default=None,
+                     help="initial return-to-go for --controller dt (default: mean training return)")
     _common(sim)
     base = sub.add_parser("baselines", help="every baseline on both networks: episodes.csv, summary.csv")
     _common(base)
@@ -80,7 +82,7 @@ def _job(args: argparse.Namespace, network: str, controller: str, trajectories: 
     scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
     return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
                        env=env, scenario=scen, trajectories=trajectories, net_path=net_file, model_path=model,
-                       batch=getattr(args, "batch", 100))
+                       batch=getattr(args, "batch", 100), target_return=getattr(args, "target_return", None))
 
 
 def _validate(args: argparse.Namespace) -> None:
@@ -166,7 +168,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     cfg = load_experiment(args.config)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
-    out = args.out if args.out is not None else Path("runs") / cfg.name
+    out = prepare_out_dir(args.out if args.out is not None else Path("runs") / cfg.name)
     start = time.perf_counter()
     info = train(cfg.model, cfg.train, data, out, {"model": asdict(cfg.model), "train": asdict(cfg.train)},
                  progress=not args.no_progress)
@@ -185,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"intersect: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        print("intersect: interrupted; no output was finished", file=sys.stderr)
+        print("intersect: interrupted; nothing half-written was kept (generate and train resume where they "
+              "stopped when rerun)", file=sys.stderr)
         return 130
     return 0
 

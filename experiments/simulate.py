@@ -50,6 +50,8 @@ class SimulateJob:
     """Trained model for the 'dt' controller."""
     batch: int = 100
     """Episodes the 'dt' controller plays at once, one forward pass for all (a tiled net in one SUMO)."""
+    target_return: float | None = None
+    """Initial return-to-go of the 'dt' controller (default: the mean return of its training episodes)."""
 
     def __post_init__(self) -> None:
         make_controller(self.controller, self.model_path)
@@ -108,7 +110,7 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
     if job.controller == "dt":
         from dt.policy import BatchedDT
 
-        records = run_batched(_tiled_for(job), BatchedDT(job.model_path), scenarios)
+        records = run_batched(_tiled_for(job), BatchedDT(job.model_path, job.target_return), scenarios)
     else:
         key = f"{job.controller}:{job.model_path}"
         if key not in _CONTROLLERS:
