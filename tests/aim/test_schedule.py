@@ -6,8 +6,15 @@ import math
 import pytest
 
 from aim.optimal import plan_position, position_plan
-from aim.schedule import (Kinematics, ScheduleConfig, build_problem, conflict_stretches, solve_enumerate, solve_milp,
-                          vehicle_model)
+from aim.schedule import (
+    Kinematics,
+    ScheduleConfig,
+    build_problem,
+    conflict_stretches,
+    solve_enumerate,
+    solve_milp,
+    vehicle_model,
+)
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.netbuild import net_file

@@ -1,14 +1,12 @@
 """Train a tiny model, then drive SUMO with it through the CLI: the whole path end to end."""
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pandas as pd
 import pytest
 
 from experiments.config import load_experiment
 from experiments.generate import generate
+from tests.cli import intersect
 
 pytestmark = pytest.mark.sumo
 
@@ -28,10 +26,6 @@ model:
   n_embd: 16
 """
 
-
-def intersect(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
-                          timeout=600)
 
 
 def test_train_then_simulate_end_to_end(tmp_path):

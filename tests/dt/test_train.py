@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import time
 
 import pytest
@@ -13,6 +11,7 @@ from safetensors.torch import load_file
 from dt.train import load_model
 from experiments.config import load_experiment
 from experiments.generate import generate
+from tests.cli import intersect, intersect_in_background
 
 pytestmark = pytest.mark.sumo
 
@@ -43,10 +42,6 @@ def setup(tmp_path_factory):
     return cfg, data
 
 
-def intersect(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
-                          timeout=600)
-
 
 def test_train_writes_a_loadable_checkpoint_and_a_loss_curve(setup, tmp_path):
     cfg, data = setup
@@ -68,9 +63,8 @@ def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(whole),
                      "--no-progress").returncode == 0
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "train", "--config", str(cfg), "--dataset",
-                             str(data), "--out", str(cut), "--no-progress"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = intersect_in_background("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut),
+                                   "--no-progress")
     deadline = time.time() + 120
     while not (cut / "checkpoint" / "model.json").exists() and time.time() < deadline:
         time.sleep(0.02)

@@ -1,20 +1,14 @@
 """The `intersect` command line, run as a user would, in fresh processes."""
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pandas as pd
 import pytest
 
 from experiments.simulate import EPISODE_COLUMNS, TRAJECTORY_COLUMNS
+from tests.cli import intersect
 
 pytestmark = pytest.mark.sumo
 
-
-def intersect(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
-                          timeout=300)
 
 
 @pytest.mark.parametrize("controller", ["uncoordinated", "sumo-right-before-left"])

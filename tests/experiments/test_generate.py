@@ -2,21 +2,17 @@
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from tests.cli import intersect, intersect_in_background
+
 pytestmark = pytest.mark.sumo
 
 CONFIG = "dataset:\n  shard_episodes: 5\n  collision_share: 0.25\n  seed: 3\n"
 
-
-def intersect(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.cli", *args], capture_output=True, text=True,
-                          timeout=600, **kw)
 
 
 def files(folder: Path) -> dict[str, bytes]:
@@ -46,9 +42,8 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(tmp_path, config):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(whole),
                      "--workers", "1", "--no-progress").returncode == 0
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "generate", "--config", str(config),
-                             "--episodes", "20", "--out", str(cut), "--workers", "1", "--no-progress"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = intersect_in_background("generate", "--config", str(config), "--episodes", "20", "--out", str(cut),
+                                   "--workers", "1", "--no-progress")
     deadline = time.time() + 120
     while not (cut / "shard-aim-00000").exists() and time.time() < deadline:
         time.sleep(0.05)

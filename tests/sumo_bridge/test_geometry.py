@@ -3,8 +3,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sumo_bridge.geometry import (candidate_pairs, footprint_corners, overlapping_pairs, rectangle_distance,
-                                  rectangles_overlap)
+from sumo_bridge.geometry import (
+    candidate_pairs,
+    footprint_corners,
+    overlapping_pairs,
+    rectangle_distance,
+    rectangles_overlap,
+)
 
 L, W = 5.0, 1.8
 
