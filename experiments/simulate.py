@@ -10,7 +10,7 @@ import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -52,9 +52,10 @@ class SimulateJob:
     """Episodes the 'dt' controller plays at once, one forward pass for all (a tiled net in one SUMO)."""
     target_return: float | None = None
     """Initial return-to-go of the 'dt' controller (default: the mean return of its training episodes)."""
-    torch_threads: int = 0
-    """CPU threads for the 'dt' controller's forward passes in each process; 0 leaves torch's default.
-    `simulate` sets it to cores / workers: oversubscribed torch threads ran 2.7x slower here."""
+    torch_threads: int = 1
+    """CPU threads for the 'dt' controller's forward passes in each process. One: the default of one
+    worker per core then leaves none idle and none oversubscribed (that ran 2x slower here), and a
+    fixed count keeps results independent of the number of workers (the sums' order depends on it)."""
 
     def __post_init__(self) -> None:
         make_controller(self.controller, self.model_path)
@@ -62,8 +63,8 @@ class SimulateJob:
             raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
-        if self.batch < 1:
-            raise ConfigError(f"batch must be >= 1, got {self.batch}")
+        if self.batch < 1 or self.torch_threads < 1:
+            raise ConfigError(f"batch and torch_threads must be >= 1, got {self.batch}, {self.torch_threads}")
 
 
 _ENVS: dict[tuple, IntersectionEnv | TiledEnvs] = {}
@@ -115,8 +116,7 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
 
         from dt.policy import BatchedDT
 
-        if job.torch_threads:
-            torch.set_num_threads(job.torch_threads)
+        torch.set_num_threads(job.torch_threads)
         records = run_batched(_tiled_for(job), BatchedDT(job.model_path, job.target_return), scenarios)
     else:
         key = f"{job.controller}:{job.model_path}"
@@ -150,8 +150,6 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True) -> tuple
     """Episodes table (one row per scenario) and, if asked, the trajectories table."""
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
-    if job.controller == "dt" and not job.torch_threads:
-        job = replace(job, torch_threads=max(1, default_workers() // workers))
     chunks = _chunks(job, workers)
     bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}", disable=not progress,
                leave=False)
