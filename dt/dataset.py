@@ -114,6 +114,8 @@ class Dataset:
         counts = [len(s["episodes"]) for s in self.shards]
         self._first = np.concatenate(([0], np.cumsum(counts)))
         self.n_episodes = int(self._first[-1])
+        self._lengths = np.concatenate([np.asarray(s["episodes"]["length"]) for s in self.shards])
+        self._window_p = self._lengths / self._lengths.sum()
 
     def _open_shard(self, entry: dict, verify: bool) -> dict[str, np.ndarray]:
         folder = self.path / entry["name"]
@@ -144,7 +146,8 @@ class Dataset:
         return out
 
     def lengths(self) -> np.ndarray:
-        return np.concatenate([np.asarray(s["episodes"]["length"]) for s in self.shards])
+        """(n_episodes,) steps of every episode."""
+        return self._lengths.copy()
 
     def windows(self, k: int, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """`batch` random windows of `k` consecutive steps, episodes drawn in proportion to their length.
@@ -152,8 +155,7 @@ class Dataset:
         A window that starts less than k steps from its episode's end is padded at the end; `mask` is 1 on
         real steps. Returns-to-go are computed within the episode: rtg[t] = sum of rewards from t on.
         """
-        lengths = self.lengths()
-        eps = rng.choice(self.n_episodes, size=batch, p=lengths / lengths.sum())
+        eps = rng.choice(self.n_episodes, size=batch, p=self._window_p)
         n_slots, n_feat = self.shards[0]["states"].shape[1:]
         out = {"states": np.zeros((batch, k, n_slots, n_feat), np.float32),
                "status": np.zeros((batch, k, n_slots), np.int8),

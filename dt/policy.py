@@ -20,68 +20,35 @@ _MODELS: dict[str, tuple] = {}
 """Models loaded in this process, by path: each worker reads a model file once."""
 
 
-class DTController:
-    """Acts with a trained model; one episode at a time."""
-
-    drives = True
-    junction_type = "priority"
-
-    def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
-        key = str(Path(model_path).resolve())
-        if key not in _MODELS:
-            _MODELS[key] = load_model(model_path)
-        self.model, self.norm, self.info = _MODELS[key]
-        self.name = "dt"
-        self.k = self.model.cfg.context_k
-        self.target_return = self.norm.target_return if target_return is None else float(target_return)
-        torch.set_grad_enabled(False)
-
-    def reset(self, context: EpisodeContext) -> None:
-        n = len(context.scenario.vehicles)
-        if n != self.model.cfg.n_slots:
-            raise ConfigError(f"the model has {self.model.cfg.n_slots} vehicle slots, the scenario {n} vehicles")
-        self.returns: list[float] = []
-        self.states: list[torch.Tensor] = []
-        self.actions: list[np.ndarray] = []
-        self.rtg = self.target_return
-
-    def act(self, obs: Observation) -> np.ndarray:
-        if self.states:
-            self.rtg -= obs.reward
-        feats = state_features(torch.from_numpy(obs.state), torch.from_numpy(obs.status))
-        self.states.append(self.norm.states(feats))
-        self.returns.append(self.rtg / self.norm.return_scale)
-        self.actions.append(np.zeros(self.model.cfg.n_slots))
-        k = min(self.k, len(self.states))
-        t0 = len(self.states) - k
-        returns = torch.tensor(self.returns[t0:], dtype=torch.float32).view(1, k, 1)
-        states = torch.stack(self.states[t0:]).unsqueeze(0)
-        actions = torch.from_numpy(np.stack(self.actions[t0:])).float().unsqueeze(0)
-        timesteps = torch.arange(t0, t0 + k).unsqueeze(0)
-        accel = self.model(returns, states, actions, timesteps)[0, -1].numpy().astype(float)
-        self.actions[-1] = accel
-        return accel
+def _model(model_path: str | Path) -> tuple:
+    key = str(Path(model_path).resolve())
+    if key not in _MODELS:
+        _MODELS[key] = load_model(model_path)
+    return _MODELS[key]
 
 
 class BatchedDT:
-    """The same policy for many episodes at once: one forward pass per step for all of them.
+    """The policy for many episodes at once: one forward pass per step for all of them.
 
     Windows shorter than K (an episode's first steps) are padded at the end; under the causal mask the
     padding cannot reach the real positions, and each row's action is read at its last real step.
     """
 
     def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
-        self.one = DTController(model_path, target_return)
+        self.model, self.norm, self.info = _model(model_path)
+        self.k = self.model.cfg.context_k
+        self.target_return = self.norm.target_return if target_return is None else float(target_return)
         self.slots: dict[int, dict] = {}
 
     def reset_slot(self, slot: int, context: EpisodeContext) -> None:
-        if len(context.scenario.vehicles) != self.one.model.cfg.n_slots:
-            raise ConfigError(f"the model has {self.one.model.cfg.n_slots} vehicle slots, the scenario "
-                              f"{len(context.scenario.vehicles)} vehicles")
-        self.slots[slot] = {"returns": [], "states": [], "actions": [], "rtg": self.one.target_return}
+        n = len(context.scenario.vehicles)
+        if n != self.model.cfg.n_slots:
+            raise ConfigError(f"the model has {self.model.cfg.n_slots} vehicle slots, the scenario {n} vehicles")
+        self.slots[slot] = {"returns": [], "states": [], "actions": [], "rtg": self.target_return}
 
+    @torch.inference_mode()
     def act_batch(self, slots: list[int], observations: list[Observation]) -> list[np.ndarray]:
-        m, norm, k_max = self.one.model, self.one.norm, self.one.k
+        m, norm, k_max = self.model, self.norm, self.k
         n = m.cfg.n_slots
         states_np = np.stack([o.state for o in observations])
         status_np = np.stack([o.status for o in observations])
@@ -112,3 +79,20 @@ class BatchedDT:
             self.slots[slot]["actions"][-1] = pred[row]
             out.append(pred[row].numpy().astype(float))
         return out
+
+
+class DTController:
+    """The same policy behind the one-episode controller interface (a batch of one)."""
+
+    name = "dt"
+    drives = True
+    junction_type = "priority"
+
+    def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
+        self.batch = BatchedDT(model_path, target_return)
+
+    def reset(self, context: EpisodeContext) -> None:
+        self.batch.reset_slot(0, context)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.batch.act_batch([0], [obs])[0]

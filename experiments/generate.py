@@ -6,6 +6,7 @@ only the shards that are missing.
 """
 from __future__ import annotations
 
+import json
 import multiprocessing
 import shutil
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -92,9 +93,11 @@ _AIM: dict[AimConfig, AimController] = {}
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
     """Run one shard's episodes in this process."""
     env = _env(cfg)
-    if spec.source == "aim" and cfg.aim not in _AIM:
-        _AIM[cfg.aim] = AimController(cfg.aim)
-    controller = _AIM.get(cfg.aim) if spec.source == "aim" else None
+    controller = None
+    if spec.source == "aim":
+        if cfg.aim not in _AIM:
+            _AIM[cfg.aim] = AimController(cfg.aim)
+        controller = _AIM[cfg.aim]
     records = []
     for e in range(spec.first, spec.first + spec.count):
         if spec.source == "aim":
@@ -130,8 +133,6 @@ def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tupl
 
 def _lock(cfg_data: dict, out: Path) -> None:
     """Record the config a dataset folder is being made from; refuse a folder made from another."""
-    import json
-
     lock = out / "run.json"
     if lock.is_file():
         previous = json.loads(lock.read_text())
