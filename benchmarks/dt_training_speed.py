@@ -1,6 +1,10 @@
 """Training samples/s of dt.model against transformers' DecisionTransformerModel at the same size, on
 the same batches, in one run (alternating rounds).
 
+Each model runs in float32 and under bf16 autocast; `intersect train` uses bf16 autocast on a CPU with
+bf16 instructions (train.precision: auto), so the headline ratio is dt.model as it trains against
+transformers out of the box (float32); the like-for-like ratios are printed as well.
+
 Usage: python benchmarks/dt_training_speed.py [--config experiments/dt_cpu.yaml] [--steps 30] [--rounds 4]
 
 Needs the benchmark extra: pip install -c constraints.txt -e '.[bench]' (transformers, no second torch).
@@ -37,19 +41,22 @@ def batches(cfg, batch: int, count: int, seed: int = 0):
             for _ in range(count)]
 
 
-def step_ours(model, opt, b) -> None:
+def step_ours(model, opt, b, bf16: bool) -> None:
     r, s, a, t = b
-    loss = ((model(r, s, a, t) - a) ** 2).mean()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        pred = model(r, s, a, t)
+    loss = ((pred.float() - a) ** 2).mean()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
 
 
-def step_reference(model, opt, b) -> None:
+def step_reference(model, opt, b, bf16: bool) -> None:
     r, s, a, t = b
-    out = model(states=s, actions=a, rewards=torch.zeros_like(r), returns_to_go=r, timesteps=t,
-                attention_mask=torch.ones(t.shape), return_dict=True)
-    loss = ((out.action_preds * 1.5 - a) ** 2).mean()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(states=s, actions=a, rewards=torch.zeros_like(r), returns_to_go=r, timesteps=t,
+                    attention_mask=torch.ones(t.shape), return_dict=True)
+    loss = ((out.action_preds.float() * 1.5 - a) ** 2).mean()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
@@ -64,25 +71,29 @@ def main() -> None:
     exp = load_experiment(args.config)
     cfg, batch = exp.model, exp.train.batch_size
     torch.manual_seed(0)
-    ours, ref = DecisionTransformer(cfg).train(), make_reference(cfg).train()
-    sides = {"dt.model": (ours, step_ours), "transformers": (ref, step_reference)}
-    opts = {name: torch.optim.AdamW(m.parameters(), lr=1e-4) for name, (m, _) in sides.items()}
+    sides = {}
+    for precision in ("fp32", "bf16"):
+        sides[f"dt.model {precision}"] = (DecisionTransformer(cfg).train(), step_ours, precision == "bf16")
+        sides[f"transformers {precision}"] = (make_reference(cfg).train(), step_reference, precision == "bf16")
+    opts = {name: torch.optim.AdamW(m.parameters(), lr=1e-4) for name, (m, _, _) in sides.items()}
     data = batches(cfg, batch, args.steps)
-    for name, (m, fn) in sides.items():
-        fn(m, opts[name], data[0])  # warm-up
+    for name, (m, fn, bf16) in sides.items():
+        fn(m, opts[name], data[0], bf16)  # warm-up
     seconds = {name: 0.0 for name in sides}
     for _ in range(args.rounds):
-        for name, (m, fn) in sides.items():
+        for name, (m, fn, bf16) in sides.items():
             start = time.perf_counter()
             for b in data:
-                fn(m, opts[name], b)
+                fn(m, opts[name], b, bf16)
             seconds[name] += time.perf_counter() - start
     samples = args.rounds * args.steps * batch
     print(f"model: K={cfg.context_k} layers={cfg.n_layer} heads={cfg.n_head} dim={cfg.n_embd}, batch {batch}, "
           f"torch threads {torch.get_num_threads()}")
     for name in sides:
-        print(f"{name:13s} {samples / seconds[name]:9.1f} samples/s  {seconds[name] / (args.rounds * args.steps):.3f} s/step")
-    print(f"ratio dt.model / transformers: {seconds['transformers'] / seconds['dt.model']:.2f}")
+        print(f"{name:18s} {samples / seconds[name]:9.1f} samples/s  {seconds[name] / (args.rounds * args.steps):.3f} s/step")
+    for ours, ref in (("bf16", "fp32"), ("fp32", "fp32"), ("bf16", "bf16")):
+        ratio = seconds[f"transformers {ref}"] / seconds[f"dt.model {ours}"]
+        print(f"ratio dt.model {ours} / transformers {ref}: {ratio:.2f}")
 
 
 if __name__ == "__main__":

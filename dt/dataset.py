@@ -6,6 +6,7 @@ Layout of a dataset folder:
     shard-aim-00000/         one shard: every array as a .npy file (memory-mapped on read)
         states.npy           (T, n, 6) float32   per step: the paper's state of every vehicle slot
         status.npy           (T, n)    int8      0 not yet entered, 1 driving, 2 left
+        route_pos.npy        (T, n)    float32   front bumper's distance along its route [m]
         actions.npy          (T, n)    float32   commanded accelerations [m/s^2]
         rewards.npy          (T,)      float32
         timesteps.npy        (T,)      int32     step index within the episode
@@ -29,8 +30,8 @@ import numpy as np
 
 from sumo_bridge.errors import SimulationError
 
-FORMAT_VERSION = 1
-ARRAYS = ("states", "status", "actions", "rewards", "timesteps", "episodes")
+FORMAT_VERSION = 2
+ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes")
 SOURCES = {"aim": 0, "uncoordinated": 1}
 EPISODE_DTYPE = np.dtype([("offset", "<i8"), ("length", "<i4"), ("collision", "u1"), ("source", "u1"),
                           ("seed", "<i8"), ("index", "<i8"), ("return", "<f8")])
@@ -46,6 +47,7 @@ class ShardData:
 
     states: np.ndarray
     status: np.ndarray
+    route_pos: np.ndarray
     actions: np.ndarray
     rewards: np.ndarray
     timesteps: np.ndarray
@@ -98,7 +100,9 @@ def verify_shard(folder: Path) -> str:
 class Dataset:
     """Read-only view of a finished dataset; arrays are memory-mapped, nothing is loaded up front."""
 
-    def __init__(self, path: Path | str, verify: bool = True) -> None:
+    def __init__(self, path: Path | str, verify: bool = True, collision_episodes: int | None = None) -> None:
+        """`collision_episodes`: use only the first this-many collision episodes (all when None), so
+        one dataset serves trainings with several collision shares."""
         self.path = Path(path)
         manifest = self.path / "manifest.json"
         if not manifest.is_file():
@@ -115,7 +119,16 @@ class Dataset:
         self._first = np.concatenate(([0], np.cumsum(counts)))
         self.n_episodes = int(self._first[-1])
         self._lengths = np.concatenate([np.asarray(s["episodes"]["length"]) for s in self.shards])
-        self._window_p = self._lengths / self._lengths.sum()
+        collision = np.concatenate([np.asarray(s["episodes"]["source"]) == SOURCES["uncoordinated"]
+                                    for s in self.shards])
+        self.used = np.ones(self.n_episodes, dtype=bool)
+        if collision_episodes is not None:
+            if collision_episodes > collision.sum():
+                raise DatasetError(f"{self.path} holds {int(collision.sum())} collision episodes, "
+                                   f"{collision_episodes} were asked for")
+            self.used[np.flatnonzero(collision)[collision_episodes:]] = False
+        weights = np.where(self.used, self._lengths, 0)
+        self._window_p = weights / weights.sum()
 
     def _open_shard(self, entry: dict, verify: bool) -> dict[str, np.ndarray]:
         folder = self.path / entry["name"]
@@ -159,6 +172,7 @@ class Dataset:
         n_slots, n_feat = self.shards[0]["states"].shape[1:]
         out = {"states": np.zeros((batch, k, n_slots, n_feat), np.float32),
                "status": np.zeros((batch, k, n_slots), np.int8),
+               "route_pos": np.zeros((batch, k, n_slots), np.float32),
                "actions": np.zeros((batch, k, n_slots), np.float32),
                "rtg": np.zeros((batch, k), np.float32), "timesteps": np.zeros((batch, k), np.int32),
                "mask": np.zeros((batch, k), np.float32)}
@@ -171,7 +185,7 @@ class Dataset:
             m = stop - start
             rewards = np.asarray(shard["rewards"][offset + start:offset + length], dtype=np.float64)
             out["rtg"][b, :m] = np.cumsum(rewards[::-1])[::-1][:m]
-            for name in ("states", "status", "actions", "timesteps"):
+            for name in ("states", "status", "route_pos", "actions", "timesteps"):
                 out[name][b, :m] = shard[name][rows]
             out["mask"][b, :m] = 1.0
         return out

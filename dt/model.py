@@ -1,9 +1,13 @@
 """A Decision Transformer (Chen et al. 2021) for accelerations of every vehicle slot, in one file.
 
 Per time step three tokens, interleaved as (return-to-go, state, action), each embedded linearly, plus
-a learned timestep embedding and a LayerNorm; causal GPT-2 style pre-LayerNorm blocks on torch's
-scaled_dot_product_attention; the next action is read from the state token through tanh, scaled to
-the acceleration limit.
+a learned timestep embedding and a LayerNorm; causal GPT-2 style pre-LayerNorm blocks; the next action
+is read from the state token through tanh, scaled to the acceleration limit.
+
+Attention is causal within a sliding window of `context_k` steps: a token of step t sees the tokens of
+steps t-K+1 .. t that precede it. On a window of K steps that is plain causal attention; on a longer
+training sequence it is the same rule, so a rollout that keeps the keys and values of the last K steps
+(`step`) computes exactly what the model computes on the whole episode.
 """
 from __future__ import annotations
 
@@ -15,13 +19,18 @@ from torch import nn
 
 from sumo_bridge.errors import ConfigError
 
+FEATURES_PER_SLOT = 10
+"""The paper's 6 state values, the route position, and a one-hot status (waiting, driving, left)."""
+NO_STEP = -(1 << 30)
+"""Step index of an empty key/value cache entry: outside every window."""
+
 
 @dataclass(frozen=True)
 class DTConfig:
     """Model size and inputs; the paper's is context_k=30, n_layer=12, n_head=8, n_embd=128."""
 
     context_k: int = 20
-    """Time steps in the context window (3 tokens each)."""
+    """Time steps each token attends over (3 tokens each)."""
     n_layer: int = 3
     n_head: int = 4
     n_embd: int = 128
@@ -43,8 +52,26 @@ class DTConfig:
 
     @property
     def state_dim(self) -> int:
-        """Per slot: the paper's 6 state values plus a one-hot status (waiting, driving, left)."""
-        return self.n_slots * 9
+        return self.n_slots * FEATURES_PER_SLOT
+
+
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout with its mask drawn as uniform < 1 - p: the same distribution as F.dropout,
+    and on CPU (where the mask of the attention weights dominates) about 1.7x cheaper to draw."""
+    if not training or p == 0.0:
+        return x
+    keep = torch.rand_like(x) >= p
+    return x * keep / (1.0 - p)
+
+
+def window_mask(n_steps: int, k: int, device: torch.device | None = None) -> torch.Tensor | None:
+    """(3n, 3n) boolean attention mask (True: may attend) of the sliding window, or None where it is
+    plain causal attention (n <= k)."""
+    if n_steps <= k:
+        return None
+    idx = torch.arange(3 * n_steps, device=device)
+    step = idx // 3
+    return (idx[None, :] <= idx[:, None]) & (step[None, :] > step[:, None] - k)
 
 
 class SelfAttention(nn.Module):
@@ -53,16 +80,35 @@ class SelfAttention(nn.Module):
         self.n_head = cfg.n_head
         self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
         self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
-        self.dropout = cfg.dropout
-        self.resid_drop = nn.Dropout(cfg.dropout)
+        self.p_drop = cfg.dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, t, c = x.shape  # (B, 3K, C)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """x (B, T, C); mask None (causal) or boolean (T, T), True where a token may attend."""
+        b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))  # (B, nh, T, hs)
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=True)
+        if self.training and self.p_drop > 0:
+            att = (q @ k.transpose(-2, -1)) * (1.0 / (k.shape[-1] ** 0.5))  # (B, nh, T, T)
+            allowed = torch.ones(t, t, dtype=torch.bool, device=x.device).tril() if mask is None else mask
+            att = dropout(att.masked_fill(~allowed, float("-inf")).softmax(dim=-1), self.p_drop, True)
+            y = att @ v
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None)
         y = y.transpose(1, 2).contiguous().view(b, t, c)  # (B, T, C)
-        return self.resid_drop(self.proj(y))
+        return dropout(self.proj(y), self.p_drop, self.training)
+
+    def step(self, x: torch.Tensor, mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+             rows: torch.Tensor, pos: torch.Tensor, every_row: bool) -> torch.Tensor:
+        """New tokens x (b, 3, C) of cache rows `rows`: their keys and values go into the ring (slots, M,
+        nh, hs) at `pos` (b, 3), then they attend over the ring under `mask` (b, 1, 3, M)."""
+        b, t, c = x.shape
+        q, k, v = self.qkv(x).split(c, dim=2)
+        shape = (b, t, self.n_head, c // self.n_head)
+        keys[rows[:, None], pos], values[rows[:, None], pos] = k.view(shape), v.view(shape)
+        past_k, past_v = (keys, values) if every_row else (keys[rows], values[rows])
+        y = F.scaled_dot_product_attention(q.view(shape).transpose(1, 2), past_k.transpose(1, 2),
+                                           past_v.transpose(1, 2), attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(b, t, c))
 
 
 class Block(nn.Module):
@@ -72,12 +118,17 @@ class Block(nn.Module):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.n_embd), nn.LayerNorm(cfg.n_embd)
         self.attn = SelfAttention(cfg)
-        self.mlp = nn.Sequential(nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.GELU(),
-                                 nn.Linear(4 * cfg.n_embd, cfg.n_embd), nn.Dropout(cfg.dropout))
+        self.fc, self.out = nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.Linear(4 * cfg.n_embd, cfg.n_embd)
+        self.p_drop = cfg.dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x))
-        return x + self.mlp(self.ln2(x))
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x), mask)
+        return x + dropout(self.out(F.gelu(self.fc(self.ln2(x)))), self.p_drop, self.training)
+
+    def step(self, x: torch.Tensor, mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+             rows: torch.Tensor, pos: torch.Tensor, every_row: bool) -> torch.Tensor:
+        x = x + self.attn.step(self.ln1(x), mask, keys, values, rows, pos, every_row)
+        return x + self.out(F.gelu(self.fc(self.ln2(x))))
 
 
 class DecisionTransformer(nn.Module):
@@ -90,7 +141,6 @@ class DecisionTransformer(nn.Module):
         self.embed_action = nn.Linear(cfg.n_slots, d)
         self.embed_timestep = nn.Embedding(cfg.max_ep_len, d)
         self.embed_ln = nn.LayerNorm(d)
-        self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.predict_action = nn.Linear(d, cfg.n_slots)
@@ -103,30 +153,76 @@ class DecisionTransformer(nn.Module):
             if isinstance(m, nn.Linear) and m.bias is not None:
                 nn.init.zeros_(m.bias)
 
+    def _time(self, timesteps: torch.Tensor) -> torch.Tensor:
+        return self.embed_timestep(timesteps.clamp(0, self.cfg.max_ep_len - 1))
+
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.predict_action(self.ln_f(x))) * self.cfg.accel_limit_mps2
+
     def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
                 timesteps: torch.Tensor) -> torch.Tensor:
-        """returns (B, K, 1), states (B, K, state_dim), actions (B, K, n_slots), timesteps (B, K) ->
-        predicted actions (B, K, n_slots): entry t is read from the token of state t, so it sees
-        returns and states up to t and actions before t only."""
-        b, k = states.shape[:2]
-        time_emb = self.embed_timestep(timesteps.clamp(0, self.cfg.max_ep_len - 1))  # (B, K, C)
+        """returns (B, L, 1), states (B, L, state_dim), actions (B, L, n_slots), timesteps (B, L) ->
+        predicted actions (B, L, n_slots): entry t is read from the token of state t, so it sees
+        returns and states of steps t-K+1 .. t and actions of steps t-K+1 .. t-1."""
+        b, n = states.shape[:2]
+        time_emb = self._time(timesteps)  # (B, L, C)
         tokens = torch.stack([self.embed_return(returns) + time_emb, self.embed_state(states) + time_emb,
-                              self.embed_action(actions) + time_emb], dim=2)  # (B, K, 3, C)
-        x = self.drop(self.embed_ln(tokens.reshape(b, 3 * k, -1)))  # (B, 3K, C): R_1, s_1, a_1, R_2, ...
+                              self.embed_action(actions) + time_emb], dim=2)  # (B, L, 3, C)
+        x = dropout(self.embed_ln(tokens.reshape(b, 3 * n, -1)), self.cfg.dropout, self.training)
+        mask = window_mask(n, self.cfg.context_k, x.device)
         for block in self.blocks:
-            x = block(x)
-        x = self.ln_f(x).reshape(b, k, 3, -1)  # (B, K, 3, C)
-        return torch.tanh(self.predict_action(x[:, :, 1])) * self.cfg.accel_limit_mps2
+            x = block(x, mask)
+        return self._head(x.reshape(b, n, 3, -1)[:, :, 1])
+
+    def step(self, cache: KVCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
+             prev_actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """One rollout step for the episodes in cache rows `rows`: feed the previous action (a_{t-1},
+        ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots).
+        returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
+        x = self.embed_ln(torch.stack([self.embed_action(prev_actions) + self._time((t - 1).clamp(min=0)),
+                                       self.embed_return(returns) + self._time(t),
+                                       self.embed_state(states) + self._time(t)], dim=1))  # (b, 3, C)
+        q_idx = 3 * t[:, None] + torch.arange(-1, 2, device=x.device)  # (b, 3) token indices a_{t-1}, R_t, s_t
+        pos = torch.remainder(q_idx, cache.size)  # their places in the ring
+        cache.index[rows[:, None], pos] = torch.where(q_idx >= 0, q_idx, torch.full_like(q_idx, NO_STEP))
+        key_idx = cache.index[rows]  # (b, M)
+        allowed = ((key_idx[:, None, :] <= q_idx[:, :, None]) & (key_idx[:, None, :] >= 0)
+                   & (torch.div(key_idx[:, None, :], 3, rounding_mode="floor")
+                      > torch.div(q_idx[:, :, None], 3, rounding_mode="floor") - self.cfg.context_k))
+        allowed |= torch.arange(cache.size, device=x.device) == pos[:, :, None]  # an empty a_{-1} sees itself
+        mask = allowed[:, None]  # (b, 1, 3, M)
+        every_row = rows.numel() == cache.rows and bool((rows == torch.arange(cache.rows)).all())
+        for block, keys, values in zip(self.blocks, cache.keys, cache.values):
+            x = block.step(x, mask, keys, values, rows, pos, every_row)
+        return self._head(x[:, 2])
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
 
-def state_features(states: torch.Tensor, status: torch.Tensor) -> torch.Tensor:
-    """(..., n_slots, 6) states and (..., n_slots) status -> (..., n_slots * 9) model input, before
-    normalisation: the 6 values then a one-hot status per slot."""
+class KVCache:
+    """Keys and values of every episode slot's recent tokens, per layer, in a ring of 3K + 2 places: the
+    tokens of steps t-K .. t that the newest step's three tokens attend to (K: context_k)."""
+
+    def __init__(self, cfg: DTConfig, slots: int, device: torch.device | str = "cpu") -> None:
+        self.size, self.rows = 3 * cfg.context_k + 2, slots
+        shape = (slots, self.size, cfg.n_head, cfg.n_embd // cfg.n_head)
+        self.keys = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
+        self.values = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
+        self.index = torch.full((slots, self.size), NO_STEP, dtype=torch.long, device=device)
+        """Token index (3 t + 0/1/2 for R_t, s_t, a_t) held in each place; NO_STEP where empty."""
+
+    def clear(self, row: int) -> None:
+        self.index[row] = NO_STEP
+
+
+def state_features(states: torch.Tensor, status: torch.Tensor, route_pos_m: torch.Tensor) -> torch.Tensor:
+    """(..., n_slots, 6) states, (..., n_slots) status and route positions -> (..., n_slots * 10) model
+    input, before normalisation: per slot the 6 values, the route position, then a one-hot status.
+    A waiting slot holds its entry point at speed 0 and route position 0, a slot that has left its
+    route's end point at speed 0 and the route's length; the one-hot tells them apart."""
     status = torch.as_tensor(status, dtype=torch.long)
     onehot = F.one_hot(status.clamp(0, 2), 3).to(torch.float32)
-    x = torch.cat([torch.as_tensor(states, dtype=torch.float32), onehot], dim=-1)
+    pos = torch.as_tensor(route_pos_m, dtype=torch.float32).unsqueeze(-1)
+    x = torch.cat([torch.as_tensor(states, dtype=torch.float32), pos, onehot], dim=-1)
     return x.flatten(-2)
-

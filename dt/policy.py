@@ -1,8 +1,8 @@
 """Rollouts of a trained Decision Transformer (the paper's Algorithm 2) as a controller.
 
 The return-to-go starts at a target (by default the mean return of the training episodes) and falls by
-each observed reward; every step the last K (return-to-go, state, action) steps go through the model
-and the prediction read from the newest state token is the acceleration of every slot.
+each observed reward; every step the new tokens go through the model, attending over the cached last K
+steps, and the prediction read from the newest state token is the acceleration of every slot.
 """
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import state_features
+from dt.model import KVCache, state_features
 from dt.train import load_model
 from sumo_bridge.errors import ConfigError
-from sumo_bridge.types import EpisodeContext, Observation
+from sumo_bridge.types import LEFT, EpisodeContext, Observation
 
 _MODELS: dict[str, tuple] = {}
 """Models loaded in this process, by path: each worker reads a model file once."""
@@ -30,54 +30,64 @@ def _model(model_path: str | Path) -> tuple:
 class BatchedDT:
     """The policy for many episodes at once: one forward pass per step for all of them.
 
-    Windows shorter than K (an episode's first steps) are padded at the end; under the causal mask the
-    padding cannot reach the real positions, and each row's action is read at its last real step.
+    Each episode slot keeps the keys and values of its last K steps (a `KVCache`), so a step feeds only
+    its three new tokens (the previous action, the return-to-go, the state) through the model; with the
+    model's sliding-window attention that is exactly the model run on the whole episode so far.
     """
 
     def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
         self.model, self.norm, self.info = _model(model_path)
-        self.k = self.model.cfg.context_k
         self.target_return = self.norm.target_return if target_return is None else float(target_return)
+        self.cache: KVCache | None = None
         self.slots: dict[int, dict] = {}
 
     def reset_slot(self, slot: int, context: EpisodeContext) -> None:
+        cfg = self.model.cfg
         n = len(context.scenario.vehicles)
-        if n != self.model.cfg.n_slots:
-            raise ConfigError(f"the model has {self.model.cfg.n_slots} vehicle slots, the scenario {n} vehicles")
-        self.slots[slot] = {"returns": [], "states": [], "actions": [], "rtg": self.target_return}
+        if n > cfg.n_slots:
+            raise ConfigError(f"the model has {cfg.n_slots} vehicle slots, the scenario {n} vehicles")
+        if self.cache is None or slot >= self.cache.rows:
+            self._grow(slot + 1)
+        self.cache.clear(slot)
+        self.slots[slot] = {"t": 0, "rtg": self.target_return, "action": torch.zeros(cfg.n_slots)}
+
+    def _grow(self, slots: int) -> None:
+        old, self.cache = self.cache, KVCache(self.model.cfg, max(slots, 1))
+        if old is not None:
+            n = old.rows
+            self.cache.index[:n] = old.index
+            for new_layer, old_layer in zip(self.cache.keys + self.cache.values, old.keys + old.values):
+                new_layer[:n] = old_layer
+
+    def _inputs(self, observations: list[Observation]) -> torch.Tensor:
+        """Normalised model inputs (b, state_dim). A scenario with fewer vehicles than the model has slots
+        fills the spare slots as vehicles that have left (zeros, status 'left')."""
+        b, n_slots = len(observations), self.model.cfg.n_slots
+        states = np.zeros((b, n_slots, 6))
+        status = np.full((b, n_slots), LEFT, dtype=np.int8)
+        route_pos = np.zeros((b, n_slots))
+        for row, o in enumerate(observations):
+            n = len(o.status_codes)
+            states[row, :n], status[row, :n], route_pos[row, :n] = o.state, o.status, o.route_pos_m
+        feats = state_features(torch.from_numpy(states), torch.from_numpy(status), torch.from_numpy(route_pos))
+        return self.norm.states(feats).float()
 
     @torch.inference_mode()
     def act_batch(self, slots: list[int], observations: list[Observation]) -> list[np.ndarray]:
-        m, norm, k_max = self.model, self.norm, self.k
-        n = m.cfg.n_slots
-        states_np = np.stack([o.state for o in observations])
-        status_np = np.stack([o.status for o in observations])
-        feats = norm.states(state_features(torch.from_numpy(states_np), torch.from_numpy(status_np)))
-        b = len(slots)
-        returns = torch.zeros(b, k_max, 1)
-        states = torch.zeros(b, k_max, m.cfg.state_dim)
-        actions = torch.zeros(b, k_max, n)
-        timesteps = torch.zeros(b, k_max, dtype=torch.long)
-        last = []
-        for row, (slot, obs) in enumerate(zip(slots, observations)):
-            h = self.slots[slot]
-            if h["states"]:
+        norm = self.norm
+        states = self._inputs(observations)
+        hist = [self.slots[s] for s in slots]
+        for h, obs in zip(hist, observations):
+            if h["t"] > 0:
                 h["rtg"] -= obs.reward
-            h["states"].append(feats[row])
-            h["returns"].append(h["rtg"] / norm.return_scale)
-            h["actions"].append(torch.zeros(n))
-            k = min(k_max, len(h["states"]))
-            t0 = len(h["states"]) - k
-            returns[row, :k, 0] = torch.tensor(h["returns"][t0:])
-            states[row, :k] = torch.stack(h["states"][t0:])
-            actions[row, :k] = torch.stack(h["actions"][t0:])
-            timesteps[row, :k] = torch.arange(t0, t0 + k)
-            last.append(k - 1)
-        pred = m(returns, states, actions, timesteps)[torch.arange(b), torch.tensor(last)]  # (B, n)
+        returns = torch.tensor([[h["rtg"] / norm.return_scale] for h in hist], dtype=torch.float32)
+        prev = torch.stack([h["action"] for h in hist])
+        t = torch.tensor([h["t"] for h in hist], dtype=torch.long)
+        pred = self.model.step(self.cache, torch.tensor(slots, dtype=torch.long), returns, states, prev, t)
         out = []
-        for row, slot in enumerate(slots):
-            self.slots[slot]["actions"][-1] = pred[row]
-            out.append(pred[row].numpy().astype(float))
+        for row, (h, obs) in enumerate(zip(hist, observations)):
+            h["action"], h["t"] = pred[row], h["t"] + 1
+            out.append(pred[row, :len(obs.status_codes)].numpy().astype(float))
         return out
 
 

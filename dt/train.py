@@ -43,6 +43,12 @@ class TrainConfig:
     """CPU threads for torch; 0 leaves torch's default."""
     normalisation_episodes: int = 2000
     """State statistics come from the first this-many episodes of the dataset."""
+    sequence_steps: int = 0
+    """Steps per training sequence; 0: twice the model's context. The sliding-window attention makes a
+    sequence longer than the context train every position of it, each with its own window."""
+    precision: str = "auto"
+    """'auto' (bf16 autocast on CUDA, and on a CPU with bf16 instructions; float32 otherwise), 'bf16'
+    or 'fp32'. Rollouts always run in float32."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "steps_per_iteration", "batch_size"):
@@ -52,6 +58,19 @@ class TrainConfig:
             raise ConfigError("train.learning_rate, train.return_scale and train.grad_clip must be > 0")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"train.device must be auto, cpu or cuda, got '{self.device}'")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ConfigError(f"train.precision must be auto, bf16 or fp32, got '{self.precision}'")
+        if self.sequence_steps < 0:
+            raise ConfigError(f"train.sequence_steps must be >= 0, got {self.sequence_steps}")
+
+
+def autocast_for(device: torch.device, precision: str):
+    """The autocast context of a training step."""
+    if precision == "auto":
+        cpu_bf16 = bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()) or bool(
+            getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
+        precision = "bf16" if device.type == "cuda" or cpu_bf16 else "fp32"
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def pick_device(name: str) -> torch.device:
@@ -75,9 +94,10 @@ class Normaliser:
         feats, returns = [], []
         for i in range(min(episodes, data.n_episodes)):
             ep = data.episode(i)
-            feats.append(state_features(torch.from_numpy(ep["states"]), torch.from_numpy(ep["status"])).numpy())
+            feats.append(features(ep).numpy())
         for shard in data.shards:
             returns.append(np.asarray(shard["episodes"]["return"]))
+        returns = [np.concatenate(returns)[data.used]]
         x = np.concatenate(feats)
         std = x.std(axis=0)
         return cls(x.mean(axis=0), np.where(std < 1e-6, 1.0, std), return_scale, float(np.concatenate(returns).mean()))
@@ -95,19 +115,27 @@ class Normaliser:
         return cls(np.asarray(d["mean"]), np.asarray(d["std"]), d["return_scale"], d["target_return"])
 
 
+def features(arrays: dict) -> torch.Tensor:
+    """Model input features (before normalisation) of dataset arrays: states, status, route_pos."""
+    return state_features(torch.from_numpy(arrays["states"]), torch.from_numpy(arrays["status"]),
+                          torch.from_numpy(arrays["route_pos"]))
+
+
 def batch_tensors(batch: dict, norm: Normaliser, device: torch.device) -> tuple[torch.Tensor, ...]:
-    feats = state_features(torch.from_numpy(batch["states"]), torch.from_numpy(batch["status"]))
-    states = norm.states(feats).to(device)
+    """Model inputs and the loss mask of a batch of windows: 1 for the slots driving at a real step."""
+    states = norm.states(features(batch)).to(device)
     returns = torch.from_numpy(batch["rtg"]).unsqueeze(-1).to(device) / norm.return_scale
     actions = torch.from_numpy(batch["actions"]).to(device)
     timesteps = torch.from_numpy(batch["timesteps"]).long().to(device)
-    mask = torch.from_numpy(batch["mask"]).to(device)
+    driving = torch.from_numpy(batch["status"] == 1).to(torch.float32)
+    mask = (driving * torch.from_numpy(batch["mask"]).unsqueeze(-1)).to(device)
     return returns, states, actions, timesteps, mask
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over real (unpadded) steps only."""
-    err = ((pred - target) ** 2).mean(dim=-1)
+    """Mean squared error over the (step, slot) entries where `mask` is 1: driving slots at real steps.
+    The other slots' actions are ignored by the simulation, so the model is not asked for them."""
+    err = (pred - target) ** 2
     return (err * mask).sum() / mask.sum().clamp(min=1.0)
 
 
@@ -182,9 +210,11 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[De
 
 # ---- the loop --------------------------------------------------------------------------------------------
 def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, resolved_config: dict,
-          progress: bool = True) -> dict:
-    """Train (or resume training) into `out`; returns the final model info."""
-    data = Dataset(data_dir)
+          progress: bool = True, collision_episodes: int | None = None) -> dict:
+    """Train (or resume training) into `out`; returns the final model info. `collision_episodes`
+    limits the collision episodes used (all when None)."""
+    data = Dataset(data_dir, collision_episodes=collision_episodes)
+    resolved_config = {**resolved_config, "collision_episodes_used": collision_episodes}
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     device = pick_device(cfg.device)
@@ -205,8 +235,8 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
         norm = Normaliser.from_dataset(data, cfg.normalisation_episodes, cfg.return_scale)
     info = {"model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
             "dataset": str(data_dir), "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast(
-        "cpu", enabled=False)
+    autocast = autocast_for(device, cfg.precision)
+    steps = cfg.sequence_steps or 2 * model_cfg.context_k
     total = cfg.iterations * cfg.steps_per_iteration
     bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step", disable=not progress,
                desc="train")
@@ -214,7 +244,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     for iteration in range(start_iteration, cfg.iterations):
         for _ in range(cfg.steps_per_iteration):
             returns, states, actions, timesteps, mask = batch_tensors(
-                data.windows(model_cfg.context_k, cfg.batch_size, rng), norm, device)
+                data.windows(steps, cfg.batch_size, rng), norm, device)
             with autocast:
                 pred = model(returns, states, actions, timesteps)
             loss = masked_mse(pred.float(), actions, mask)

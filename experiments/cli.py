@@ -10,10 +10,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from experiments.config import load_experiment
+from experiments.config import check_runnable, load_experiment
 from experiments.generate import generate
 from experiments.registry import BASELINES, CONTROLLERS
 from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
+from experiments.tables import format_table, summary_table
 from networks import NETWORKS
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError, IntersectError
@@ -63,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run = sub.add_parser("run", help="run an experiment file end to end: generate, train, evaluate, report")
+    run.add_argument("config", type=Path, help="experiment YAML file, e.g. experiments/quick.yaml")
+    run.add_argument("--out", type=Path, default=None, help="results folder (default: results/<experiment name>)")
+    run.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    run.add_argument("--quiet", action="store_true", help="no progress output, only the summary")
     return parser
 
 
@@ -104,28 +110,6 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         write_csv_atomic(trajectories, out / "trajectories.csv")
     write_csv_atomic(episodes, out / "episodes.csv")
     print(format_table(summary_table(episodes)))
-
-
-def summary_table(episodes: pd.DataFrame) -> pd.DataFrame:
-    """Per network and controller: means over scenarios, collision and stuck rates."""
-    g = episodes.groupby(["network", "controller"], sort=False)
-    return pd.DataFrame({
-        "episodes": g.size(),
-        "avg_return": g["return"].mean().round(2),
-        "avg_length_s": g["length_s"].mean().round(2),
-        "collision_rate": g["collision"].mean().round(3),
-        "mean_delay_s": g["mean_delay_s"].mean().round(2),
-        "stuck_rate": g["stuck"].mean().round(3),
-        "max_abs_accel_mps2": g["max_abs_accel_mps2"].max().round(2),
-    }).reset_index()
-
-
-def format_table(table: pd.DataFrame) -> str:
-    """A markdown table, without needing the tabulate package."""
-    cols = list(table.columns)
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in table.itertuples(index=False)]
-    return "\n".join(lines)
 
 
 def cmd_baselines(args: argparse.Namespace) -> None:
@@ -176,7 +160,18 @@ def cmd_train(args: argparse.Namespace) -> None:
           f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
 
 
-COMMANDS = {"simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate, "train": cmd_train}
+def cmd_run(args: argparse.Namespace) -> None:
+    from experiments.run import run_experiment
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    cfg = load_experiment(args.config)  # validate before anything is made
+    check_runnable(cfg)
+    out = prepare_out_dir(args.out if args.out is not None else Path("results") / cfg.name)
+    run_experiment(args.config, out, args.workers, progress=not args.quiet)
+
+
+COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate, "train": cmd_train}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

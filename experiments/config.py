@@ -36,14 +36,70 @@ class DatasetConfig:
     """Episodes per shard file set; the unit of parallel work and of resuming."""
     max_collision_tries: int = 200
     """Uncoordinated scenarios tried per collision episode before giving up."""
+    episodes: int = 0
+    """0: collision_free_per_combination episodes per entry combination; else this many episodes in
+    all, with the same collision share (for small datasets)."""
 
     def __post_init__(self) -> None:
         if self.collision_free_per_combination < 0 or self.seed < 0:
             raise ConfigError("collision_free_per_combination and seed must be >= 0")
         if not 0 <= self.collision_share <= 10:
             raise ConfigError(f"collision_share must be in [0, 10], got {self.collision_share}")
+        if self.episodes < 0:
+            raise ConfigError(f"episodes must be >= 0, got {self.episodes}")
         if self.shard_episodes < 1 or self.max_collision_tries < 1:
             raise ConfigError("shard_episodes and max_collision_tries must be >= 1")
+
+
+TABLES = ("I", "II", "III", "V")
+"""The paper's tables `intersect run` makes (Table IV, continuous flow, is not built yet)."""
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """What `intersect run` measures after training: the paper's tables, every controller on the same
+    scenarios."""
+
+    tables: tuple[str, ...] = TABLES
+    scenarios: int = 100
+    """Held-out test scenarios per table (Table II: as many drawn from the training distribution)."""
+    seed: int = 0
+    """Seed of the test scenarios."""
+    train_seed: int = 1
+    """Seed of Table II's scenarios: the training stream's distribution, other draws than the dataset's."""
+    collision_shares: tuple[float, ...] = (0.0, 0.05, 0.10, 0.20)
+    """Table I: one Decision Transformer per share (collision episodes per AIM episode)."""
+    model_share: float = 0.10
+    """The share of the model used in Tables II, III and V (its model is results/<name>/model)."""
+    baselines: tuple[str, ...] = ("aim", "optimal", "sumo-priority", "sumo-allway-stop", "sumo-tls")
+    """Measured beside the Decision Transformer in every table."""
+    speed_noise: float = 0.02
+    """Table III: u_max of the velocity noise."""
+    batch: int = 100
+    """Decision Transformer episodes played at once."""
+    target_return: float = 0.0
+    """Initial return-to-go of the Decision Transformer; 0: the mean return of its training episodes."""
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.tables) - set(TABLES))
+        if unknown:
+            raise ConfigError(f"tables: unknown table '{unknown[0]}' (known: {', '.join(TABLES)})")
+        if self.scenarios < 1 or self.batch < 1:
+            raise ConfigError(f"scenarios and batch must be >= 1, got {self.scenarios}, {self.batch}")
+        if self.seed < 0 or self.train_seed < 0:
+            raise ConfigError("seed and train_seed must be >= 0")
+        if not self.collision_shares or any(not 0 <= c <= 10 for c in self.collision_shares):
+            raise ConfigError(f"collision_shares must be a non-empty list of values in [0, 10], "
+                              f"got {list(self.collision_shares)}")
+        if not 0 <= self.speed_noise < 1:
+            raise ConfigError(f"speed_noise must be in [0, 1), got {self.speed_noise}")
+        if self.target_return < 0:
+            raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
+        from experiments.registry import CONTROLLERS
+
+        for name in self.baselines:
+            if name not in CONTROLLERS:
+                raise ConfigError(f"baselines: unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
 
 
 @dataclass(frozen=True)
@@ -57,6 +113,7 @@ class ExperimentConfig:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     model: DTConfig = field(default_factory=DTConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def __post_init__(self) -> None:
         if self.model.n_slots != self.scenario.n_vehicles:
@@ -88,6 +145,9 @@ def _build(cls: type, data: Any, where: str) -> Any:
         if dataclasses.is_dataclass(kind):
             values[name] = _build(kind, value, key)
             continue
+        if typing.get_origin(kind) is tuple:
+            values[name] = _sequence(typing.get_args(kind)[0], value, key)
+            continue
         allowed = _SCALARS[kind.__name__]
         if isinstance(value, bool) and kind is not bool or not isinstance(value, allowed):
             raise ConfigError(f"{key}: expected {kind.__name__}, got {value!r}")
@@ -96,6 +156,17 @@ def _build(cls: type, data: Any, where: str) -> Any:
         return cls(**values)
     except ConfigError as exc:
         raise ConfigError(f"{where}: {exc}") from exc
+
+
+def _sequence(kind: type, value: Any, key: str) -> tuple:
+    """A YAML list of scalars of `kind` as a tuple."""
+    if not isinstance(value, list):
+        raise ConfigError(f"{key}: expected a list of {kind.__name__}, got {value!r}")
+    allowed = _SCALARS[kind.__name__]
+    for item in value:
+        if isinstance(item, bool) and kind is not bool or not isinstance(item, allowed):
+            raise ConfigError(f"{key}: expected a list of {kind.__name__}, got {item!r} in it")
+    return tuple(float(v) if kind is float else v for v in value)
 
 
 def load_experiment(path: Path | str) -> ExperimentConfig:
@@ -114,6 +185,15 @@ def load_experiment(path: Path | str) -> ExperimentConfig:
         raise ConfigError(f"{path}: expected a mapping of sections at the top level")
     data.setdefault("name", path.stem)
     return _build(ExperimentConfig, data, str(path))
+
+
+def check_runnable(cfg: ExperimentConfig) -> None:
+    """What `intersect run` needs beyond a valid file: a dataset with enough collision episodes."""
+    ev = cfg.evaluate
+    needed = max((*ev.collision_shares, ev.model_share) if "I" in ev.tables else (ev.model_share,))
+    if needed > cfg.dataset.collision_share + 1e-12:
+        raise ConfigError(f"{cfg.name}: evaluate needs a collision share of {needed}, dataset.collision_share "
+                          f"is {cfg.dataset.collision_share}")
 
 
 def resolved(cfg: ExperimentConfig) -> dict[str, Any]:

@@ -18,7 +18,10 @@ model:
 train:
   iterations: 10
   steps_per_iteration: 500
-  batch_size: 64
-  learning_rate: 0.0001
+  batch_size: 32
+  sequence_steps: 40      # 2 x context: every position trains with its own sliding window
+  learning_rate: 0.0003
   warmup_steps: 500
   seed: 0
+evaluate:
+  collision_shares: [0.10]   # this dataset holds 10 % collision episodes: Table I has one row

@@ -43,6 +43,7 @@ def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[
     d = cfg.dataset
     n_free = d.collision_free_per_combination * len(entry_combinations(cfg.env.network, cfg.scenario.n_vehicles))
     n_col = int(round(n_free * d.collision_share))
+    episodes = episodes if episodes is not None else (d.episodes or None)
     if episodes is not None:
         if episodes < 1:
             raise ConfigError(f"--episodes must be >= 1, got {episodes}")
@@ -110,19 +111,20 @@ def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
 
 def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> ShardData:
     """Concatenate episodes into a shard: the state before each action, the action, its reward."""
-    states, status, actions, rewards, steps = [], [], [], [], []
+    states, status, route_pos, actions, rewards, steps = [], [], [], [], [], []
     index = np.zeros(len(records), dtype=EPISODE_DTYPE)
     offset = 0
     for k, (rec, scenario_index) in enumerate(records):
         obs = rec.observations[:-1]
         states.append(stacked_states(obs).astype(np.float32))
         status.append(np.array([o.status_codes for o in obs], dtype=np.int8))
+        route_pos.append(np.array([o.route_pos for o in obs], dtype=np.float32))
         actions.append(rec.actions_mps2.astype(np.float32))
         rewards.append(rec.rewards.astype(np.float32))
         steps.append(np.arange(len(obs), dtype=np.int32))
         index[k] = (offset, len(obs), rec.metrics["collision"], source, seed, scenario_index, rec.metrics["return"])
         offset += len(obs)
-    return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(actions),
+    return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(route_pos), np.concatenate(actions),
                      np.concatenate(rewards), np.concatenate(steps), index)
 
 
@@ -156,6 +158,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     run["config"].pop("name")
     run["config"].pop("model")  # how a dataset will be learnt from is not part of it either
     run["config"].pop("train")
+    run["config"].pop("evaluate")
     try:
         _lock(run, out)
     except OSError as exc:

@@ -1,5 +1,6 @@
-# The paper's data: 500 AIM episodes for each of the 1,024 entry combinations (512,000) plus 10 %
-# collision episodes (51,200): 563,200 episodes.
+# The paper's sizes: 500 AIM episodes for each of the 1,024 entry combinations (512,000); the paper's
+# main model adds 10 % collision episodes (51,200: 563,200 episodes). The dataset holds 20 % (102,400)
+# so that Table I can train on 0, 5, 10 and 20 % from it.
 env:
   network: four_way
 scenario:
@@ -7,7 +8,7 @@ scenario:
 dataset:
   out_dir: datasets/paper
   collision_free_per_combination: 500
-  collision_share: 0.10
+  collision_share: 0.20
   seed: 0
 model:
   context_k: 30

@@ -30,7 +30,7 @@ EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "str
                    "collision", "collision_sumo", "collision_geometric", "mean_delay_s", "stuck",
                    "vehicles_left", "steps", "max_abs_accel_mps2")
 TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
-                      "length_m", "width_m", "accel_mps2")
+                      "route_pos_m", "length_m", "width_m", "accel_mps2")
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ def trajectory_rows(record: EpisodeRecord, length_m: float, width_m: float) -> l
         for i in np.flatnonzero(obs.status == DRIVING):
             accel = float(record.actions_mps2[t, i]) if t < last else float("nan")
             rows.append((record.scenario.index, obs.time_s, int(i), routes[i], obs.state[i, 0], obs.state[i, 1],
-                         obs.state[i, 2], obs.angle_deg[i], length_m, width_m, accel))
+                         obs.state[i, 2], obs.angle_deg[i], obs.route_pos_m[i], length_m, width_m, accel))
     return rows
 
 

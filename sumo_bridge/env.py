@@ -16,7 +16,7 @@ from sumo_bridge.errors import ConfigError, InsertionError
 from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, copy_offset_m, copy_prefix, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
-from sumo_bridge.scenarios import Scenario, check_network
+from sumo_bridge.scenarios import STREAM_TAGS, Scenario, check_network
 from sumo_bridge.session import INSERT_OFFSET_M, StepEvents, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
@@ -41,9 +41,15 @@ class EnvConfig:
     max_episode_s: float = 120.0
     """An episode still running after this is truncated and its vehicles count as stuck [s]."""
     vehicle: VehicleType = field(default_factory=VehicleType)
+    speed_noise: float = 0.0
+    """Velocity noise u_max: each driven vehicle's executed speed is the commanded one times 1 + u,
+    u uniform in [-u_max, u_max], drawn per vehicle per step (then clipped to [0, v_max]). The draws
+    of an episode depend on its scenario only. SUMO's own drivers are not perturbed."""
 
     def __post_init__(self) -> None:
         check_network(self.network)
+        if not 0 <= self.speed_noise < 1:
+            raise ConfigError(f"speed_noise must be in [0, 1), got {self.speed_noise}")
         if self.dt_s <= 0 or self.max_episode_s <= 0:
             raise ConfigError("dt_s and max_episode_s must be > 0")
         if not 0 <= self.v_min_mps < self.v_max_mps:
@@ -115,6 +121,10 @@ class IntersectionEnv:
         else:
             self.session.reload()
         self.drive = drive
+        self._noise = None
+        if self.cfg.speed_noise > 0:
+            tag = [0x401CE, STREAM_TAGS.get(scenario.stream, 0), scenario.seed, scenario.index]
+            self._noise = np.random.default_rng(np.random.SeedSequence(tag))
         self.schedule(scenario)
         self._init_state(len(scenario.vehicles))
         self.step_count = -1
@@ -183,10 +193,16 @@ class IntersectionEnv:
     def _apply(self, accel_mps2: list[float]) -> None:
         lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
         ids, speeds = [], []
+        noise = None
+        if self._noise is not None:
+            u = self.cfg.speed_noise
+            noise = self._noise.uniform(-u, u, size=len(self.speed)).tolist()
         for i in self.driving:
             a = accel_mps2[i]
             a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
             v = self.speed[i] + a * dt
+            if noise is not None:
+                v *= 1.0 + noise[i]
             ids.append(self.ids[i])
             speeds.append(vmax if v > vmax else (0.0 if v < 0.0 else v))
         if ids:

@@ -29,7 +29,9 @@ def test_episodes_read_back_with_their_index(tiny):
     for i in range(15):
         ep = data.episode(i)
         t = len(ep["rewards"])
-        assert ep["states"].shape == (t, 5, 6) and ep["actions"].shape == (t, 5)
+        assert ep["states"].shape == (t, 5, 6) and ep["actions"].shape == (t, 5) and ep["route_pos"].shape == (t, 5)
+        driving = ep["status"] == 1
+        assert np.all(np.diff(ep["route_pos"], axis=0)[driving[:-1] & driving[1:]] >= 0)
         assert np.array_equal(ep["timesteps"], np.arange(t))
         assert np.all(np.abs(ep["actions"]) <= 1.5 + 1e-6)
         assert bool(ep["meta"]["collision"]) == (i >= 12)
@@ -69,3 +71,11 @@ def test_a_corrupt_shard_is_named_on_load(tiny, tmp_path):
 def test_a_folder_without_manifest_is_not_a_dataset(tmp_path):
     with pytest.raises(DatasetError, match="manifest.json missing"):
         Dataset(tmp_path)
+
+
+def test_one_dataset_serves_several_collision_shares(tiny):
+    data = Dataset(tiny, collision_episodes=1)
+    assert data.used.sum() == 13 and data.used[:13].all() and not data.used[13:].any()
+    assert Dataset(tiny, collision_episodes=0).used.sum() == 12
+    with pytest.raises(DatasetError, match="holds 3 collision episodes, 4 were asked for"):
+        Dataset(tiny, collision_episodes=4)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dt.model import DecisionTransformer, DTConfig, state_features
+from dt.model import DecisionTransformer, DTConfig, KVCache, state_features, window_mask
 from dt.train import masked_mse
 
 CFG = DTConfig(context_k=8, n_layer=2, n_head=2, n_embd=32, dropout=0.0, max_ep_len=100)
@@ -28,10 +28,55 @@ def test_shapes_and_action_range(model):
     assert pred.abs().max() <= 1.5
 
 
-def test_state_features_append_a_one_hot_status():
-    x = state_features(torch.zeros(3, 5, 6), torch.tensor([[0, 1, 2, 1, 0]] * 3))
-    assert x.shape == (3, 45)
-    assert x[0, 6:9].tolist() == [1, 0, 0] and x[0, 15:18].tolist() == [0, 1, 0] and x[0, 24:27].tolist() == [0, 0, 1]
+def test_state_features_append_route_position_and_a_one_hot_status():
+    x = state_features(torch.zeros(3, 5, 6), torch.tensor([[0, 1, 2, 1, 0]] * 3), torch.full((3, 5), 7.0))
+    assert x.shape == (3, 50)
+    assert x[0, 6].item() == 7.0 and x[0, 16].item() == 7.0
+    assert x[0, 7:10].tolist() == [1, 0, 0] and x[0, 17:20].tolist() == [0, 1, 0] and x[0, 27:30].tolist() == [0, 0, 1]
+
+
+def test_the_window_mask_is_causal_within_k_steps():
+    assert window_mask(8, 8) is None  # within the context: plain causal attention
+    m = window_mask(5, 2)
+    assert m.shape == (15, 15)
+    # the state token of step 3 (index 10) sees R_2, s_2, a_2, R_3 and itself, nothing of step 1 or later
+    assert m[10].nonzero().flatten().tolist() == [6, 7, 8, 9, 10]
+
+
+def test_a_sequence_longer_than_the_context_attends_within_a_sliding_window(model):
+    # Each layer looks K steps back, so with 2 layers the prediction at step 19 depends on steps
+    # 19 - 2(K-1) .. 19 and on nothing earlier. (Larger weights than at initialisation, so that an
+    # influence two layers away is well above rounding.)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.3)
+    base = list(inputs(b=2, k=20))
+    first = 19 - 2 * (CFG.context_k - 1)
+    pred = model(*base)[:, 19]
+
+    def changed_at(step: int) -> torch.Tensor:
+        x = [z.clone() for z in base]
+        x[1][:, step] += 5.0
+        return model(*x)[:, 19]
+
+    assert torch.equal(pred, changed_at(first - 1))
+    assert (pred - changed_at(first)).abs().max() > 1e-5
+
+
+def test_the_kv_cached_step_reproduces_the_whole_sequence(model):
+    r, s, a, t = inputs(b=3, k=25)
+    full = model(r, s, a, t)
+    cache = KVCache(CFG, slots=6)
+    rows = torch.tensor([5, 0, 3])
+    steps = []
+    with torch.no_grad():
+        for i in range(25):
+            prev = a[:, i - 1] if i else torch.zeros(3, CFG.n_slots)
+            steps.append(model.step(cache, rows, r[:, i], s[:, i], prev, t[:, i] * 0 + i))
+    # the cached step uses step indices as timesteps, so the reference does too
+    ref = model(r, s, a, torch.arange(25).repeat(3, 1))
+    assert torch.allclose(torch.stack(steps, dim=1), ref, atol=1e-5)
+    assert not torch.allclose(ref, full, atol=1e-4)  # the timesteps matter
 
 
 @pytest.mark.parametrize("which", [0, 1, 2], ids=["return", "state", "action"])
@@ -59,10 +104,11 @@ def test_tokens_are_interleaved_per_step_not_grouped_by_kind(model):
     assert torch.allclose(model(*base)[:, 0], model(*ret)[:, 0], atol=1e-6)
 
 
-def test_masked_loss_ignores_padding():
+def test_masked_loss_ignores_padding_and_slots_not_driving():
     pred, target = torch.zeros(1, 4, 5), torch.ones(1, 4, 5)
     target[0, 2:] = 100.0
-    mask = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    target[0, :, 4] = 50.0
+    mask = torch.tensor([[1.0, 1.0, 0.0, 0.0]]).unsqueeze(-1) * torch.tensor([1.0, 1, 1, 1, 0])
     assert masked_mse(pred, target, mask).item() == pytest.approx(1.0)
 
 
@@ -72,7 +118,7 @@ def test_a_tiny_dataset_is_overfit_to_near_zero_loss():
     r, s, a, t = inputs(b=4)
     a = torch.tanh(a)  # reachable targets inside the +-1.5 output range
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    mask = torch.ones(4, 8)
+    mask = torch.ones(4, 8, 5)
     for _ in range(400):
         loss = masked_mse(m(r, s, a, t), a, mask)
         opt.zero_grad()

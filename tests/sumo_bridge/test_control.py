@@ -49,3 +49,22 @@ def test_vehicles_enter_where_the_context_says(make_env):
     obs = env.reset(Scenario("four_way", (VehicleSpec(0.0, "E", "W", 10.0),)))
     assert obs.route_pos_m[0] == pytest.approx(env.context.entry_pos_m, abs=1e-9)
     assert obs.speed_mps[0] == 10.0
+
+
+def test_velocity_noise_scales_each_executed_speed_within_its_bound_reproducibly(make_env):
+    env = make_env(speed_noise=0.02)
+    scenario = Scenario("four_way", (VehicleSpec(0.0, "N", "S", 8.0), VehicleSpec(0.0, "W", "E", 8.0)), index=3)
+    runs = []
+    for _ in range(2):
+        obs = env.reset(scenario)
+        ratios, speeds = [], []
+        for _ in range(60):
+            commanded = np.clip(obs.speed_mps + 0.5 * 0.1, 0.0, 13.89)
+            obs = env.step(np.full(2, 0.5)).obs
+            ratios.extend(obs.speed_mps / commanded)
+            speeds.append(obs.speed_mps.copy())
+        runs.append(np.array(speeds))
+        ratios = np.array(ratios)
+        assert np.all(np.abs(ratios - 1.0) <= 0.02 + 1e-9)
+        assert ratios.std() > 0.005  # drawn per vehicle per step, not a constant factor
+    assert np.array_equal(runs[0], runs[1])  # the draws depend on the scenario only

@@ -1,0 +1,220 @@
+"""`intersect run`: one experiment file end to end — generate, train, evaluate — into results/<name>/.
+
+Every stage records the hash of the resolved config it was made from in `stages.json`. A stage whose
+output exists under the same hash is skipped; a changed config makes the stage (and what depends on
+it) again; an interrupted stage resumes (datasets by shard, training by checkpoint) or is redone
+(evaluations: each writes its CSV atomically at the end).
+
+Layout of results/<name>/:
+    config.yaml                the resolved experiment config
+    stages.json                stage -> config hash
+    dataset/                   the offline dataset (AIM + collision episodes)
+    model/                     the Decision Transformer of evaluate.model_share (`--model` accepts it)
+    models/collision-0.05/ ... one per other share of Table I
+    episodes/<evaluation>.csv  one row per scenario per evaluation
+    table_*.csv, summary.md    the tables
+    fig3_*.png, fig4_noise.png, training_loss.png, fcd/   figures and sumo-gui replays
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import pandas as pd
+import yaml
+
+from dt.dataset import write_json_atomic
+from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
+from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
+from sumo_bridge.env import EnvConfig
+from sumo_bridge.scenarios import ScenarioConfig
+
+
+def config_hash(obj) -> str:
+    """Hash of plain data (dataclasses included), independent of dict order."""
+    data = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One controller on one set of scenarios: a CSV under episodes/."""
+
+    name: str
+    job: SimulateJob
+    model_stage: str | None = None
+    """Stage name of the model a 'dt' evaluation uses."""
+
+
+class Runner:
+    def __init__(self, cfg: ExperimentConfig, out: Path, workers: int, progress: bool = True) -> None:
+        self.cfg, self.out, self.workers, self.progress = cfg, out, workers, progress
+        self.stages_file = out / "stages.json"
+        self.stages: dict[str, str] = json.loads(self.stages_file.read_text()) if self.stages_file.is_file() else {}
+        self.log: list[str] = []
+
+    # ---- bookkeeping -------------------------------------------------------------------------------
+    def _done(self, stage: str, key: str, output: Path) -> bool:
+        return self.stages.get(stage) == key and output.exists()
+
+    def _record(self, stage: str, key: str) -> None:
+        self.stages[stage] = key
+        write_json_atomic(self.stages, self.stages_file)
+
+    def _say(self, text: str) -> None:
+        self.log.append(text)
+        if self.progress:
+            print(text, flush=True)
+
+    # ---- stages -----------------------------------------------------------------------------------
+    def dataset_key(self) -> str:
+        c = self.cfg
+        d = replace(c.dataset, out_dir="")
+        return config_hash({"env": c.env, "scenario": c.scenario, "aim": c.aim, "dataset": d})
+
+    def make_dataset(self) -> Path:
+        from experiments.generate import generate
+
+        folder, key = self.out / "dataset", self.dataset_key()
+        if not self._done("dataset", key, folder / "manifest.json"):
+            if self.stages.get("dataset") not in (None, key):
+                shutil.rmtree(folder, ignore_errors=True)  # made from another config: make it again
+            start = time.perf_counter()
+            generate(self.cfg, folder, None, self.workers, progress=self.progress)
+            self._record("dataset", key)
+            self._say(f"dataset: {time.perf_counter() - start:.1f} s")
+        return folder
+
+    def model_stage(self, share: float) -> tuple[str, Path]:
+        if abs(share - self.cfg.evaluate.model_share) < 1e-12:
+            return "model", self.out / "model"
+        return f"model-collision-{share:.2f}", self.out / "models" / f"collision-{share:.2f}"
+
+    def model_key(self, share: float) -> str:
+        c = self.cfg
+        return config_hash({"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share})
+
+    def train_model(self, share: float, dataset: Path) -> Path:
+        from dt.dataset import Dataset
+        from dt.train import train
+
+        stage, folder = self.model_stage(share)
+        key = self.model_key(share)
+        if self._done(stage, key, folder / "checkpoint" / "model.json"):
+            return folder
+        if self.stages.get(stage) not in (None, key):
+            shutil.rmtree(folder, ignore_errors=True)
+        n_aim = Dataset(dataset, verify=False).manifest["episodes"]["aim"]
+        collision_episodes = int(round(share * n_aim))
+        folder.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        c = self.cfg
+        train(c.model, c.train, dataset, folder, {"model": dataclasses.asdict(c.model),
+                                                   "train": dataclasses.asdict(c.train)},
+              progress=self.progress, collision_episodes=collision_episodes)
+        self._record(stage, key)
+        self._say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
+                  f"{time.perf_counter() - start:.1f} s")
+        return folder
+
+    def evaluate(self, ev: Evaluation) -> pd.DataFrame:
+        path = self.out / "episodes" / f"{ev.name}.csv"
+        job_fields = {k: v for k, v in dataclasses.asdict(ev.job).items() if k != "model_path"}
+        key = config_hash({"job": job_fields,
+                           "model": self.stages.get(ev.model_stage) if ev.model_stage else None})
+        stage = f"episodes/{ev.name}"
+        if not self._done(stage, key, path):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            episodes, _ = simulate(ev.job, self.workers, progress=self.progress)
+            write_csv_atomic(episodes, path)
+            self._record(stage, key)
+            self._say(f"{stage}: {len(episodes)} episodes in {time.perf_counter() - start:.1f} s")
+        return pd.read_csv(path)
+
+
+# ---- the evaluations of each table ------------------------------------------------------------------------
+def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network: str | None = None,
+        vehicles: int | None = None, noise: float = 0.0, model: Path | None = None,
+        trajectories: bool = False) -> SimulateJob:
+    ev = cfg.evaluate
+    env = replace(cfg.env, network=network or cfg.env.network, speed_noise=noise)
+    scenario = replace(cfg.scenario, n_vehicles=vehicles or cfg.scenario.n_vehicles)
+    return SimulateJob(controller=controller, scenarios=ev.scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
+                       stream=stream, env=env, scenario=scenario, trajectories=trajectories,
+                       model_path=None if model is None else str(model), batch=ev.batch,
+                       target_return=ev.target_return or None)
+
+
+def settings(cfg: ExperimentConfig) -> dict[str, dict]:
+    """Named evaluation settings: the scenarios and perturbations every table's controllers share."""
+    n = cfg.scenario.n_vehicles
+    out = {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise}}
+    other = "three_way" if cfg.env.network == "four_way" else "four_way"
+    out[f"{cfg.env.network}-3"] = {"vehicles": 3}
+    out[f"{other}-{n}"] = {"network": other}
+    return out
+
+
+def table_settings(cfg: ExperimentConfig) -> dict[str, list[str]]:
+    other = "three_way" if cfg.env.network == "four_way" else "four_way"
+    tables = {"I": ["test"], "II": ["train"], "III": ["test", "noise"],
+              "V": [f"{cfg.env.network}-3", f"{other}-{cfg.scenario.n_vehicles}"]}
+    return {t: tables[t] for t in cfg.evaluate.tables}
+
+
+def drives_under_noise(controller: str) -> bool:
+    return not controller.startswith("sumo-")
+
+
+def run_experiment(path: Path | str, out: Path | None = None, workers: int | None = None,
+                   progress: bool = True) -> Path:
+    """Run the experiment file; returns the results folder."""
+    from experiments import report
+
+    cfg = load_experiment(path)
+    check_runnable(cfg)
+    out = Path(out) if out is not None else Path("results") / cfg.name
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(_plain(resolved(cfg)), sort_keys=False))
+    runner = Runner(cfg, out, workers or default_workers(), progress)
+    start = time.perf_counter()
+    dataset = runner.make_dataset()
+    ev = cfg.evaluate
+    shares = list(dict.fromkeys([ev.model_share, *(ev.collision_shares if "I" in ev.tables else ())]))
+    models = {share: runner.train_model(share, dataset) for share in shares}
+    frames = {}
+    for table, names in table_settings(cfg).items():
+        for setting in names:
+            kw = settings(cfg)[setting]
+            dt_shares = shares if table == "I" else [ev.model_share]
+            for share in dt_shares:
+                name = f"{setting}-dt-collision-{share:.2f}"
+                if name not in frames:
+                    stage = runner.model_stage(share)[0]
+                    frames[name] = runner.evaluate(Evaluation(name, job(cfg, "dt", model=models[share], **kw), stage))
+            for controller in ev.baselines:
+                name = f"{setting}-{controller}"
+                if name not in frames and (setting != "noise" or drives_under_noise(controller)):
+                    if controller == "optimal" and kw.get("vehicles", cfg.scenario.n_vehicles) > 8:
+                        continue
+                    frames[name] = runner.evaluate(Evaluation(name, job(cfg, controller, **kw)))
+    report.write(cfg, out, frames, models[ev.model_share], runner)
+    runner._say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
+    return out
+
+
+def _plain(data):
+    if isinstance(data, dict):
+        return {k: _plain(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_plain(v) for v in data]
+    return data
+
+
+__all__ = ["run_experiment", "job", "Runner", "Evaluation", "config_hash", "EnvConfig", "ScenarioConfig"]

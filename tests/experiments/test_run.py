@@ -1,0 +1,156 @@
+"""`intersect run`: every experiment file end to end at a tiny budget, stage reuse, and user errors."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from experiments.config import load_experiment
+from sumo_bridge.sumo_home import binary, sumo_home
+from tests.cli import intersect
+
+pytestmark = pytest.mark.sumo
+
+EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
+TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
+        "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
+        "evaluate": {"scenarios": 3, "batch": 3}}
+
+
+def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
+    """The experiment file with its budgets (dataset size, training steps, scenarios) cut down."""
+    data = yaml.safe_load(source.read_text()) or {}
+    for section, values in [*TINY.items(), *extra.items()]:
+        data.setdefault(section, {}).update(values)
+    path = folder / source.name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def run(config: Path, out: Path) -> subprocess.CompletedProcess:
+    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
+def test_every_experiment_file_loads_and_validates(path):
+    cfg = load_experiment(path)
+    assert cfg.name == path.stem and cfg.evaluate.tables
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
+def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
+    cfg = load_experiment(path)
+    out = tmp_path / "results"
+    done = run(tiny_copy(path, tmp_path), out)
+    for table in cfg.evaluate.tables:
+        frame = pd.read_csv(out / f"table_{table}.csv")
+        assert len(frame) > 0 and f"Table {table}:" in done.stdout
+    summary = (out / "summary.md").read_text()
+    assert all(f"## Table {t}:" in summary for t in cfg.evaluate.tables)
+    assert (out / "model" / "checkpoint" / "model.safetensors").is_file()
+    assert (out / "training_loss.png").is_file()
+    if "I" in cfg.evaluate.tables:
+        t1 = pd.read_csv(out / "table_I.csv")
+        assert sorted(t1.loc[t1["controller"] == "dt", "collision_share"]) == sorted(cfg.evaluate.collision_shares)
+        assert set(cfg.evaluate.baselines) <= set(t1["controller"])
+    if "II" in cfg.evaluate.tables:
+        assert (out / "fig3_loss.png").is_file() and list((out / "fcd").glob("*.sumocfg"))
+    resolved = yaml.safe_load((out / "config.yaml").read_text())
+    assert resolved["evaluate"]["scenarios"] == 3 and resolved["model"] == json.loads(
+        json.dumps(resolved["model"]))
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("quick")
+    config = tiny_copy(Path("experiments/quick.yaml"), folder, evaluate={"scenarios": 3, "batch": 3,
+                                                                         "collision_shares": [0.0, 0.1]})
+    out = folder / "results"
+    run(config, out)
+    return config, out
+
+
+def test_a_rerun_reuses_every_stage_and_gives_the_same_tables(quick, tmp_path):
+    config, out = quick
+    before = {p.name: p.read_bytes() for p in out.glob("table_*.csv")}
+    model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
+    stages = json.loads((out / "stages.json").read_text())
+    done = run(config, out)
+    assert "## This run" not in (out / "summary.md").read_text()  # nothing was made again
+    assert {p.name: p.read_bytes() for p in out.glob("table_*.csv")} == before
+    assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
+    assert json.loads((out / "stages.json").read_text()) == stages
+    assert done.stdout
+
+
+def test_a_changed_evaluation_reruns_the_evaluations_only(quick, tmp_path):
+    config, out = quick
+    data = yaml.safe_load(config.read_text())
+    data["evaluate"]["scenarios"] = 4
+    changed = tmp_path / "quick.yaml"
+    changed.write_text(yaml.safe_dump(data))
+    model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
+    run(changed, out)
+    summary = (out / "summary.md").read_text()
+    assert "episodes/test-aim: 4 episodes" in summary
+    assert "dataset:" not in summary and "trained on" not in summary
+    assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
+    assert len(pd.read_csv(out / "episodes" / "test-aim.csv")) == 4
+
+
+def test_the_model_of_a_run_drives_simulate(quick, tmp_path):
+    _, out = quick
+    done = intersect("simulate", "--controller", "dt", "--model", str(out / "model"), "--scenarios", "2",
+                     "--batch", "2", "--workers", "1", "--out", str(tmp_path / "sim"), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert len(pd.read_csv(tmp_path / "sim" / "episodes.csv")) == 2
+
+
+def test_the_fcd_files_replay_the_episode_in_sumo(quick, tmp_path):
+    _, out = quick
+    cfg = sorted((out / "fcd").glob("*.sumocfg"))[0]
+    replay = tmp_path / "replay.xml"
+    done = subprocess.run([str(binary("sumo")), "-c", cfg.name, "--fcd-output", str(replay), "--no-step-log",
+                           "--no-warnings"], cwd=cfg.parent, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "SUMO_HOME": str(sumo_home())})
+    assert done.returncode == 0, done.stderr
+    recorded = pd.read_xml(cfg.with_name(cfg.name.replace(".sumocfg", ".fcd.xml")), xpath=".//vehicle")
+    replayed = pd.read_xml(replay, xpath=".//vehicle")
+    assert len(replayed) >= 0.9 * len(recorded) and set(replayed["id"]) == set(recorded["id"])
+    # the replayed positions are the recorded ones
+    first = recorded.iloc[len(recorded) // 2]
+    match = replayed[(replayed["id"] == first["id"]) & ((replayed["x"] - first["x"]).abs() < 0.02)
+                     & ((replayed["y"] - first["y"]).abs() < 0.02)]
+    assert len(match) >= 1
+
+
+@pytest.mark.parametrize("content, expected", [
+    ("evaluate:\n  tabels: [I]\n", "evaluate.tabels: unknown key"),
+    ("evaluate:\n  scenarios: many\n", "evaluate.scenarios: expected int"),
+    ("evaluate:\n  tables: [VII]\n", "unknown table 'VII'"),
+    ("evaluate:\n  collision_shares: 0.1\n", "evaluate.collision_shares: expected a list of float"),
+    ("evaluate:\n  baselines: [aim, fifo]\n", "unknown controller 'fifo'"),
+    ("dataset:\n  collision_share: 0.05\n", "evaluate needs a collision share of 0.2"),
+    ("model: [1, 2\n", "not valid YAML"),
+])
+def test_a_malformed_experiment_is_one_line_and_writes_nothing(tmp_path, content, expected):
+    path = tmp_path / "bad.yaml"
+    path.write_text(content)
+    out = tmp_path / "results"
+    done = intersect("run", str(path), "--out", str(out))
+    assert done.returncode == 2
+    assert expected in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_a_missing_experiment_file_is_one_line(tmp_path):
+    done = intersect("run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "results"))
+    assert done.returncode == 2 and "experiment file not found" in done.stderr
+    assert not (tmp_path / "results").exists()
