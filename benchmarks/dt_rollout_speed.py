@@ -32,7 +32,7 @@ class RecomputedDT(BatchedDT):
     @torch.inference_mode()
     def act_batch(self, slots, observations):
         m, k = self.model, self.model.cfg.context_k
-        feats = self._inputs(observations)
+        feats = self._inputs(observations, [self.slots[s] for s in slots])
         rows = []
         for row, (slot, obs) in enumerate(zip(slots, observations)):
             h = self.slots[slot]

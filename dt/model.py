@@ -40,6 +40,11 @@ class DTConfig:
     n_slots: int = 5
     """Vehicle slots in a state; an action is one acceleration per slot."""
     accel_limit_mps2: float = 1.5
+    past_actions: bool = True
+    """False: the action tokens keep their place but carry no acceleration (only their timestep), so
+    the model cannot predict an action by copying the previous one. Measured here: trained on AIM data
+    with past actions, the model reproduced braking that had begun (-1.38 against -1.43 m/s^2, teacher
+    forced) but not its onset (-0.50 against -1.46), and in closed loop it never began to brake."""
 
     def __post_init__(self) -> None:
         for name in ("context_k", "n_layer", "n_head", "n_embd", "max_ep_len", "n_slots"):
@@ -165,6 +170,8 @@ class DecisionTransformer(nn.Module):
         predicted actions (B, L, n_slots): entry t is read from the token of state t, so it sees
         returns and states of steps t-K+1 .. t and actions of steps t-K+1 .. t-1."""
         b, n = states.shape[:2]
+        if not self.cfg.past_actions:
+            actions = torch.zeros_like(actions)
         time_emb = self._time(timesteps)  # (B, L, C)
         tokens = torch.stack([self.embed_return(returns) + time_emb, self.embed_state(states) + time_emb,
                               self.embed_action(actions) + time_emb], dim=2)  # (B, L, 3, C)
@@ -179,6 +186,8 @@ class DecisionTransformer(nn.Module):
         """One rollout step for the episodes in cache rows `rows`: feed the previous action (a_{t-1},
         ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots).
         returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
+        if not self.cfg.past_actions:
+            prev_actions = torch.zeros_like(prev_actions)
         x = self.embed_ln(torch.stack([self.embed_action(prev_actions) + self._time((t - 1).clamp(min=0)),
                                        self.embed_return(returns) + self._time(t),
                                        self.embed_state(states) + self._time(t)], dim=1))  # (b, 3, C)

@@ -13,8 +13,8 @@ import torch
 
 from dt.model import KVCache, state_features
 from dt.train import load_model
-from sumo_bridge.errors import ConfigError
-from sumo_bridge.types import LEFT, EpisodeContext, Observation
+from sumo_bridge.errors import ConfigError, SimulationError
+from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
 
 _MODELS: dict[str, tuple] = {}
 """Models loaded in this process, by path: each worker reads a model file once."""
@@ -44,12 +44,13 @@ class BatchedDT:
     def reset_slot(self, slot: int, context: EpisodeContext) -> None:
         cfg = self.model.cfg
         n = len(context.scenario.vehicles)
-        if n > cfg.n_slots:
+        if n > cfg.n_slots and not context.continuous:
             raise ConfigError(f"the model has {cfg.n_slots} vehicle slots, the scenario {n} vehicles")
         if self.cache is None or slot >= self.cache.rows:
             self._grow(slot + 1)
         self.cache.clear(slot)
-        self.slots[slot] = {"t": 0, "rtg": self.target_return, "action": torch.zeros(cfg.n_slots)}
+        self.slots[slot] = {"t": 0, "rtg": self.target_return, "action": torch.zeros(cfg.n_slots),
+                            "vehicles": list(range(n)) if n <= cfg.n_slots else [-1] * cfg.n_slots}
 
     def _grow(self, slots: int) -> None:
         old, self.cache = self.cache, KVCache(self.model.cfg, max(slots, 1))
@@ -59,24 +60,29 @@ class BatchedDT:
             for new_layer, old_layer in zip(self.cache.keys + self.cache.values, old.keys + old.values):
                 new_layer[:n] = old_layer
 
-    def _inputs(self, observations: list[Observation]) -> torch.Tensor:
-        """Normalised model inputs (b, state_dim). A scenario with fewer vehicles than the model has slots
-        fills the spare slots as vehicles that have left (zeros, status 'left')."""
+    def _inputs(self, observations: list[Observation], hist: list[dict]) -> torch.Tensor:
+        """Normalised model inputs (b, state_dim). Slot k shows vehicle h["vehicles"][k]; a slot without
+        one (a scenario with fewer vehicles than slots, or a free slot in continuous flow) shows a
+        vehicle that has left (zeros, status 'left')."""
         b, n_slots = len(observations), self.model.cfg.n_slots
         states = np.zeros((b, n_slots, 6))
         status = np.full((b, n_slots), LEFT, dtype=np.int8)
         route_pos = np.zeros((b, n_slots))
-        for row, o in enumerate(observations):
-            n = len(o.status_codes)
-            states[row, :n], status[row, :n], route_pos[row, :n] = o.state, o.status, o.route_pos_m
+        for row, (o, h) in enumerate(zip(observations, hist)):
+            if len(o.status_codes) > n_slots:
+                _assign_slots(h["vehicles"], o.status_codes)
+            which = np.array(h["vehicles"])
+            used = np.flatnonzero(which >= 0)
+            idx = which[used]
+            states[row, used], status[row, used], route_pos[row, used] = o.state[idx], o.status[idx], o.route_pos_m[idx]
         feats = state_features(torch.from_numpy(states), torch.from_numpy(status), torch.from_numpy(route_pos))
         return self.norm.states(feats).float()
 
     @torch.inference_mode()
     def act_batch(self, slots: list[int], observations: list[Observation]) -> list[np.ndarray]:
         norm = self.norm
-        states = self._inputs(observations)
         hist = [self.slots[s] for s in slots]
+        states = self._inputs(observations, hist)
         for h, obs in zip(hist, observations):
             if h["t"] > 0:
                 h["rtg"] -= obs.reward
@@ -87,8 +93,27 @@ class BatchedDT:
         out = []
         for row, (h, obs) in enumerate(zip(hist, observations)):
             h["action"], h["t"] = pred[row], h["t"] + 1
-            out.append(pred[row, :len(obs.status_codes)].numpy().astype(float))
+            accel = np.zeros(len(obs.status_codes))
+            for k, i in enumerate(h["vehicles"]):
+                if i >= 0:
+                    accel[i] = float(pred[row, k])
+            out.append(accel)
         return out
+
+
+def _assign_slots(vehicles: list[int], status: tuple) -> None:
+    """Continuous flow: a slot is freed when its vehicle leaves, and a vehicle that starts driving takes
+    the lowest free slot."""
+    for k, i in enumerate(vehicles):
+        if i >= 0 and status[i] != DRIVING:
+            vehicles[k] = -1
+    held = set(vehicles)
+    for i, st in enumerate(status):
+        if st == DRIVING and i not in held:
+            if -1 not in vehicles:
+                raise SimulationError(f"more vehicles are driving than the model has slots ({len(vehicles)}); "
+                                      f"limit env.max_in_area to it")
+            vehicles[vehicles.index(-1)] = i
 
 
 class DTController:

@@ -51,8 +51,8 @@ class DatasetConfig:
             raise ConfigError("shard_episodes and max_collision_tries must be >= 1")
 
 
-TABLES = ("I", "II", "III", "V")
-"""The paper's tables `intersect run` makes (Table IV, continuous flow, is not built yet)."""
+TABLES = ("I", "II", "III", "IV", "V")
+"""The paper's tables `intersect run` makes."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,14 @@ class EvaluateConfig:
     """Measured beside the Decision Transformer in every table."""
     speed_noise: float = 0.02
     """Table III: u_max of the velocity noise."""
+    continuous_s: float = 300.0
+    """Table IV: vehicles keep arriving for this long [s]; those not let in by then never enter."""
+    continuous_episodes: int = 10
+    """Table IV: continuous-flow episodes per controller."""
+    arrival_rate_vps: float = 0.5
+    """Table IV: Poisson arrivals over all arms [vehicles/s] (above what the area can serve)."""
+    max_in_area: int = 5
+    """Table IV: at most this many vehicles in the network at once."""
     batch: int = 100
     """Decision Transformer episodes played at once."""
     target_return: float = 0.0
@@ -93,6 +101,8 @@ class EvaluateConfig:
                               f"got {list(self.collision_shares)}")
         if not 0 <= self.speed_noise < 1:
             raise ConfigError(f"speed_noise must be in [0, 1), got {self.speed_noise}")
+        if self.continuous_s <= 0 or self.arrival_rate_vps <= 0 or self.continuous_episodes < 1 or self.max_in_area < 1:
+            raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
         from experiments.registry import CONTROLLERS
@@ -194,6 +204,9 @@ def check_runnable(cfg: ExperimentConfig) -> None:
     if needed > cfg.dataset.collision_share + 1e-12:
         raise ConfigError(f"{cfg.name}: evaluate needs a collision share of {needed}, dataset.collision_share "
                           f"is {cfg.dataset.collision_share}")
+    if "IV" in ev.tables and ev.max_in_area > cfg.model.n_slots:
+        raise ConfigError(f"{cfg.name}: evaluate.max_in_area ({ev.max_in_area}) exceeds the model's "
+                          f"{cfg.model.n_slots} vehicle slots")
 
 
 def resolved(cfg: ExperimentConfig) -> dict[str, Any]:

@@ -15,6 +15,7 @@ model:
   n_head: 8
   n_embd: 128
   dropout: 0.1
+  past_actions: false     # see DTConfig.past_actions: with them the model copies and never starts to brake
 train:
   iterations: 10
   steps_per_iteration: 500

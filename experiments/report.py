@@ -80,6 +80,23 @@ def table_iii(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_iv(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
+    ev = cfg.evaluate
+    rows = []
+    for c in ["dt", *ev.baselines]:
+        for setting, label in (("test", "single interaction"), ("continuous", f"continuous, {ev.continuous_s:g} s")):
+            name = dt_name(setting, ev.model_share) if c == "dt" else f"{setting}-{c}"
+            if name not in frames:
+                continue
+            f = frames[name]
+            rows.append({"traffic": label, "controller": c, "episodes": len(f),
+                         "vehicles_per_episode": round(f["vehicles_entered"].mean(), 1),
+                         "return_per_vehicle": round(f["return"].sum() / max(1, f["vehicles_entered"].sum()), 2),
+                         "collision_rate": round(f["collision"].mean(), 3),
+                         "mean_delay_s": round(f["mean_delay_s"].mean(), 2), "stuck_rate": round(f["stuck"].mean(), 3)})
+    return pd.DataFrame(rows)
+
+
 def table_v(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     from experiments.run import settings, table_settings
 
@@ -99,6 +116,8 @@ TITLES = {
     "I": "Table I: collision-data share (one DT per share; test scenarios)",
     "II": "Table II: DT against AIM and the optimal schedule, scenario by scenario (training distribution)",
     "III": "Table III: velocity noise (executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step)",
+    "IV": "Table IV: continuous flow (Poisson arrivals, at most max_in_area vehicles in the network at once) "
+          "against single interactions; a collision ends an episode",
     "V": "Table V: other traffic and intersection (DT trained on the experiment's own setting)",
 }
 
@@ -115,6 +134,8 @@ def write(cfg: ExperimentConfig, out: Path, frames: dict, model: Path, runner) -
         tables["II"] = table_ii(cfg, per_scenario)
     if "III" in ev.tables:
         tables["III"] = table_iii(cfg, frames)
+    if "IV" in ev.tables:
+        tables["IV"] = table_iv(cfg, frames)
     if "V" in ev.tables:
         tables["V"] = table_v(cfg, frames)
     for name, table in tables.items():

@@ -141,11 +141,17 @@ class Runner:
 # ---- the evaluations of each table ------------------------------------------------------------------------
 def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network: str | None = None,
         vehicles: int | None = None, noise: float = 0.0, model: Path | None = None,
-        trajectories: bool = False) -> SimulateJob:
+        trajectories: bool = False, flow: bool = False) -> SimulateJob:
     ev = cfg.evaluate
     env = replace(cfg.env, network=network or cfg.env.network, speed_noise=noise)
     scenario = replace(cfg.scenario, n_vehicles=vehicles or cfg.scenario.n_vehicles)
-    return SimulateJob(controller=controller, scenarios=ev.scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
+    scenarios = ev.scenarios
+    if flow:
+        env = replace(env, max_in_area=ev.max_in_area, admit_until_s=ev.continuous_s,
+                      max_episode_s=ev.continuous_s + 120.0)
+        scenario = replace(scenario, flow_s=ev.continuous_s, flow_rate_vps=ev.arrival_rate_vps)
+        scenarios = ev.continuous_episodes
+    return SimulateJob(controller=controller, scenarios=scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
                        stream=stream, env=env, scenario=scenario, trajectories=trajectories,
                        model_path=None if model is None else str(model), batch=ev.batch,
                        target_return=ev.target_return or None)
@@ -154,7 +160,8 @@ def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network
 def settings(cfg: ExperimentConfig) -> dict[str, dict]:
     """Named evaluation settings: the scenarios and perturbations every table's controllers share."""
     n = cfg.scenario.n_vehicles
-    out = {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise}}
+    out = {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise},
+           "continuous": {"flow": True}}
     other = "three_way" if cfg.env.network == "four_way" else "four_way"
     out[f"{cfg.env.network}-3"] = {"vehicles": 3}
     out[f"{other}-{n}"] = {"network": other}
@@ -163,7 +170,7 @@ def settings(cfg: ExperimentConfig) -> dict[str, dict]:
 
 def table_settings(cfg: ExperimentConfig) -> dict[str, list[str]]:
     other = "three_way" if cfg.env.network == "four_way" else "four_way"
-    tables = {"I": ["test"], "II": ["train"], "III": ["test", "noise"],
+    tables = {"I": ["test"], "II": ["train"], "III": ["test", "noise"], "IV": ["test", "continuous"],
               "V": [f"{cfg.env.network}-3", f"{other}-{cfg.scenario.n_vehicles}"]}
     return {t: tables[t] for t in cfg.evaluate.tables}
 
@@ -201,8 +208,8 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
             for controller in ev.baselines:
                 name = f"{setting}-{controller}"
                 if name not in frames and (setting != "noise" or drives_under_noise(controller)):
-                    if controller == "optimal" and kw.get("vehicles", cfg.scenario.n_vehicles) > 8:
-                        continue
+                    if controller == "optimal" and (kw.get("vehicles", cfg.scenario.n_vehicles) > 8 or kw.get("flow")):
+                        continue  # its schedule is solved for a known, small set of vehicles
                     frames[name] = runner.evaluate(Evaluation(name, job(cfg, controller, **kw)))
     report.write(cfg, out, frames, models[ev.model_share], runner)
     runner._say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")

@@ -28,7 +28,7 @@ from sumo_bridge.types import DRIVING, Controller
 
 EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
                    "collision", "collision_sumo", "collision_geometric", "mean_delay_s", "stuck",
-                   "vehicles_left", "steps", "max_abs_accel_mps2")
+                   "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2")
 TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
                       "route_pos_m", "length_m", "width_m", "accel_mps2")
 

@@ -46,8 +46,18 @@ class EnvConfig:
     u uniform in [-u_max, u_max], drawn per vehicle per step (then clipped to [0, v_max]). The draws
     of an episode depend on its scenario only. SUMO's own drivers are not perturbed."""
 
+    max_in_area: int = 0
+    """0: every vehicle enters at its scenario time. Else continuous flow: a vehicle enters only while
+    fewer than this many are in the network, in scenario order, no earlier than its scenario time, and
+    once the vehicle before it on its arm is `entry_gap_m` beyond a car length along."""
+    entry_gap_m: float = 5.0
+    admit_until_s: float = 0.0
+    """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
+
     def __post_init__(self) -> None:
         check_network(self.network)
+        if self.max_in_area < 0 or self.entry_gap_m < 0 or self.admit_until_s < 0:
+            raise ConfigError(f"max_in_area and entry_gap_m must be >= 0, got {self.max_in_area}, {self.entry_gap_m}")
         if not 0 <= self.speed_noise < 1:
             raise ConfigError(f"speed_noise must be in [0, 1), got {self.speed_noise}")
         if self.dt_s <= 0 or self.max_episode_s <= 0:
@@ -128,6 +138,8 @@ class IntersectionEnv:
         self.schedule(scenario)
         self._init_state(len(scenario.vehicles))
         self.step_count = -1
+        if self.pending:
+            self._admit()
 
     def schedule(self, scenario: Scenario) -> None:
         """Add the scenario's vehicles to the simulation, each at its entry step from now."""
@@ -137,9 +149,46 @@ class IntersectionEnv:
         self._index = {vid: i for i, vid in enumerate(self.ids)}
         self.vehicle_routes = tuple(self.routes[route_id(v.origin, v.destination)] for v in scenario.vehicles)
         self.entry_steps = [round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles]
+        self.pending: list[int] = []
+        """Vehicles not yet let in (continuous flow), in order."""
+        if self.cfg.max_in_area:
+            self.pending = list(range(len(scenario.vehicles)))[::-1]  # popped from the end
+            self.admitted_step = [1 << 62] * len(scenario.vehicles)
+            return
         start = self.session.step_index
         for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
             self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps)
+
+    def _admit(self) -> None:
+        """Continuous flow: let in the next vehicles while the area has room (they enter next step)."""
+        cfg, pending, status = self.cfg, self.pending, self.status
+        if cfg.admit_until_s and (self.step_count + 1) * cfg.dt_s > cfg.admit_until_s + 1e-9:
+            self.dropped += len(pending)
+            pending.clear()
+            return
+        waiting_to_depart = sum(1 for i in range(len(status)) if status[i] == WAITING
+                                and self.admitted_step[i] <= self.step_count + 1)
+        room = cfg.max_in_area - len(self.driving) - waiting_to_depart
+        while pending and room > 0:
+            i = pending[-1]
+            if self.entry_steps[i] > self.step_count + 1 or not self._arm_clear(i):
+                return
+            pending.pop()
+            self.admitted_step[i] = self.entry_steps[i] = self.step_count + 1
+            self._next_check_step = min(self._next_check_step, self.step_count + 1)
+            v = self.scenario.vehicles[i]
+            self.session.add_vehicle(self.ids[i], self.vehicle_routes[i].route_id, self.session.step_index,
+                                     v.entry_speed_mps)
+            room -= 1
+
+    def _arm_clear(self, i: int) -> bool:
+        """The vehicle let in before i on its arm has entered and moved a car length plus the gap on."""
+        origin = self.scenario.vehicles[i].origin
+        need = 2 * self.cfg.vehicle.length_m + INSERT_OFFSET_M + self.cfg.entry_gap_m
+        for j in range(i - 1, -1, -1):
+            if self.scenario.vehicles[j].origin == origin and self.admitted_step[j] < 1 << 62:
+                return self.status[j] == LEFT or (self.status[j] == DRIVING and self.route_pos[j] >= need)
+        return True
 
     def _init_state(self, n: int) -> None:
         # Per-vehicle state lives in plain lists: for at most 12 vehicles a step costs far less in
@@ -166,6 +215,8 @@ class IntersectionEnv:
         self.exit_step = [-1] * n
         self.free_flow = [0] * n
         self.collided = [False] * n
+        self.dropped = 0
+        """Continuous flow: vehicles that never entered (still waiting at admit_until_s)."""
         self.collision_sumo = False
         self.collision_geometric = False
 
@@ -174,7 +225,7 @@ class IntersectionEnv:
         c = self.cfg
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
                               c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
-                              c.vehicle.length_m + INSERT_OFFSET_M)
+                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:
@@ -217,8 +268,10 @@ class IntersectionEnv:
         if self.step_count >= self._next_check_step:
             self._check_insertions()
         self._observe()
+        if self.pending:
+            self._admit()
         pairs = self._collisions(collisions)
-        terminated = self._left == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
+        terminated = self._left + self.dropped == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
         reward = self._reward(pairs)
         return StepResult(self.observation(reward), reward, terminated, self._truncated(), pairs)
 
@@ -247,10 +300,11 @@ class IntersectionEnv:
         self.driving.sort()
 
     def _check_insertions(self) -> None:
-        waiting = [self.entry_steps[i] for i, st in enumerate(self.status) if st == WAITING]
+        pending = set(self.pending)
+        waiting = [self.entry_steps[i] for i, st in enumerate(self.status) if st == WAITING and i not in pending]
         self._next_check_step = min(waiting, default=1 << 62)
         for i, st in enumerate(self.status):
-            if st == WAITING and self.entry_steps[i] <= self.step_count:
+            if st == WAITING and i not in pending and self.entry_steps[i] <= self.step_count:
                 v = self.scenario.vehicles[i]
                 raise InsertionError(f"SUMO did not insert vehicle {i} ({v.origin}->{v.destination}) at "
                                      f"{v.entry_time_s:.1f} s of scenario {self.scenario.index}")

@@ -7,7 +7,7 @@ import numpy as np
 
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.scenarios import Scenario
-from sumo_bridge.types import DRIVING, LEFT, Controller, Observation
+from sumo_bridge.types import DRIVING, LEFT, WAITING, Controller, Observation
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
 def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
               executed: np.ndarray) -> dict[str, float | int | bool]:
     last = observations[-1]
-    all_left = all(st == LEFT for st in last.status_codes)
+    all_left = sum(st == LEFT for st in last.status_codes) + env.dropped == len(last.status_codes)
     delays = env.delays_s()
     return {
         "length_s": round(last.time_s, 6),
@@ -75,6 +75,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collision_sumo": bool(env.collision_sumo),
         "collision_geometric": bool(env.collision_geometric),
         "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
+        "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),
         "steps": len(rewards),

@@ -33,8 +33,15 @@ class ScenarioConfig:
     """Speed at which every vehicle enters at the start of its arm [m/s]."""
     time_step_s: float = 0.1
     """Entry times are multiples of this [s]; match the environment's step."""
+    flow_s: float = 0.0
+    """0: a single interaction of n_vehicles. Else continuous flow: vehicles keep arriving for this
+    long [s] (n_vehicles is then unused; the env's max_in_area lets them in)."""
+    flow_rate_vps: float = 0.5
+    """Arrival rate of continuous flow, a Poisson process over all arms [vehicles/s]."""
 
     def __post_init__(self) -> None:
+        if self.flow_s < 0 or self.flow_rate_vps <= 0:
+            raise ConfigError(f"flow_s must be >= 0 and flow_rate_vps > 0, got {self.flow_s}, {self.flow_rate_vps}")
         if not 1 <= self.n_vehicles <= MAX_VEHICLES:
             raise ConfigError(f"vehicles must be between 1 and {MAX_VEHICLES}, got {self.n_vehicles}")
         for name in ("entry_window_s", "min_headway_s", "entry_speed_mps"):
@@ -114,10 +121,31 @@ def sample_scenario(network: str, cfg: ScenarioConfig, rng: np.random.Generator,
     return Scenario(network, vehicles)
 
 
+def sample_flow(network: str, cfg: ScenarioConfig, rng: np.random.Generator) -> Scenario:
+    """Continuous flow: Poisson arrivals for cfg.flow_s seconds, each on a random arm to another arm."""
+    check_network(network)
+    arms = NETWORKS[network].arms
+    times, t = [], 0.0
+    while True:
+        t += rng.exponential(1.0 / cfg.flow_rate_vps)
+        if t > cfg.flow_s:
+            break
+        times.append(round(round(t / cfg.time_step_s) * cfg.time_step_s, 6))
+    vehicles = []
+    for k, entry in enumerate(times):
+        origin = str(arms[rng.integers(len(arms))])
+        dest = str(rng.choice([a for a in arms if a != origin]))
+        vehicles.append(VehicleSpec(entry - times[0], origin, dest, cfg.entry_speed_mps))
+    return Scenario(network, tuple(vehicles))
+
+
 def make_scenario(network: str, cfg: ScenarioConfig, stream: str, seed: int, index: int,
                   per_combination: bool = False) -> Scenario:
     """Scenario `index` of `seed`; with `per_combination`, index i uses entry combination i mod 4**n."""
     rng = scenario_rng(stream, seed, index)
+    if cfg.flow_s > 0:
+        s = sample_flow(network, cfg, rng)
+        return Scenario(s.network, s.vehicles, stream, seed, index)
     origins = None
     if per_combination:
         arms = NETWORKS[network].arms

@@ -93,6 +93,8 @@ class EpisodeContext:
     vehicle_width_m: float
     entry_pos_m: float
     """Route position of a vehicle's front bumper when it enters [m]."""
+    continuous: bool = False
+    """Continuous flow: vehicles enter when the area has room, not at their scenario times."""
 
 
 class Controller(Protocol):

@@ -125,3 +125,15 @@ def test_a_tiny_dataset_is_overfit_to_near_zero_loss():
         loss.backward()
         opt.step()
     assert loss.item() < 1e-3
+
+
+def test_without_past_actions_the_action_inputs_change_nothing():
+    torch.manual_seed(0)
+    m = DecisionTransformer(DTConfig(context_k=8, n_layer=2, n_head=2, n_embd=32, dropout=0.0, max_ep_len=100,
+                                     past_actions=False)).eval()
+    r, s, a, t = inputs()
+    assert torch.equal(m(r, s, a, t), m(r, s, a + 5.0, t))
+    cache = KVCache(m.cfg, slots=2)
+    with torch.no_grad():
+        first = m.step(cache, torch.tensor([0, 1]), r[:, 0], s[:, 0], a[:, 0] * 0, torch.zeros(2, dtype=torch.long))
+    assert torch.allclose(first, m(r[:, :1], s[:, :1], a[:, :1], torch.zeros(2, 1, dtype=torch.long))[:, 0], atol=1e-6)

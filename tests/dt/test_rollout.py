@@ -54,3 +54,18 @@ def test_dt_without_a_model_is_one_line(tmp_path):
     done = intersect("simulate", "--controller", "dt", "--model", str(tmp_path / "none"), "--scenarios", "2",
                      "--out", str(tmp_path), "--no-progress")
     assert done.returncode == 2 and "no trained model" in done.stderr
+
+
+def test_continuous_flow_gives_each_driving_vehicle_a_slot_and_frees_it_on_leaving():
+    from dt.policy import _assign_slots
+    from sumo_bridge.errors import SimulationError
+
+    slots = [-1, -1, -1]
+    _assign_slots(slots, (1, 0, 1, 0))
+    assert slots == [0, 2, -1]
+    _assign_slots(slots, (2, 1, 1, 0))  # 0 left, 1 entered: 1 takes the freed slot
+    assert slots == [1, 2, -1]
+    _assign_slots(slots, (2, 1, 1, 1))
+    assert slots == [1, 2, 3]
+    with pytest.raises(SimulationError, match="more vehicles are driving than the model has slots"):
+        _assign_slots(slots, (1, 1, 1, 1))

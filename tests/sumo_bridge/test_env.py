@@ -59,3 +59,24 @@ def test_stacked_states_equal_each_observations_state(make_env):
     env = make_env()
     rec = run_episode(env, Uncoordinated(), make_scenario("four_way", ScenarioConfig(), "test", 0, 2))
     assert np.array_equal(stacked_states(rec.observations), np.stack([o.state for o in rec.observations]))
+
+
+def test_continuous_flow_keeps_the_area_under_its_cap_and_spaces_each_arm(make_env):
+    from aim.manager import AimController
+    from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+    from sumo_bridge.types import LEFT, WAITING
+
+    env = make_env(max_in_area=5, admit_until_s=90.0, max_episode_s=250.0)
+    scenario = make_scenario("four_way", ScenarioConfig(flow_s=90.0, flow_rate_vps=0.5), "test", 0, 2)
+    assert len(scenario.vehicles) > 30  # more arrivals than the area can serve in the time
+    rec = run_episode(env, AimController(), scenario)
+    status = np.array([o.status_codes for o in rec.observations])
+    assert (status == DRIVING).sum(axis=1).max() == 5  # the cap binds and holds
+    entered = np.flatnonzero((status != WAITING).any(axis=0))
+    first = [int(np.argmax(status[:, i] != WAITING)) for i in entered]
+    assert first == sorted(first)  # let in in scenario order
+    assert all(round(scenario.vehicles[i].entry_time_s / 0.1) <= f for i, f in zip(entered, first))
+    assert max(first) * 0.1 <= 90.0 + 1e-9 and len(entered) < len(scenario.vehicles)  # the rest never enter
+    assert rec.metrics["vehicles_entered"] == len(entered) == rec.metrics["vehicles_left"]
+    assert not rec.metrics["collision"] and not rec.metrics["stuck"]
+    assert (status[-1, entered] == LEFT).all()

@@ -47,3 +47,15 @@ def test_scenarios_are_well_formed(network):
 def test_vehicle_count_out_of_range_is_refused(n):
     with pytest.raises(ConfigError, match="vehicles must be between 1 and 12"):
         ScenarioConfig(n_vehicles=n)
+
+
+def test_continuous_flow_scenarios_are_poisson_arrivals_over_the_window():
+    from sumo_bridge.scenarios import make_scenario
+
+    cfg = ScenarioConfig(flow_s=300.0, flow_rate_vps=0.5)
+    counts = [len(make_scenario("four_way", cfg, "test", 0, i).vehicles) for i in range(20)]
+    assert 130 < np.mean(counts) < 170  # 0.5 vehicles/s for 300 s
+    s = make_scenario("four_way", cfg, "test", 0, 0)
+    times = [v.entry_time_s for v in s.vehicles]
+    assert times == sorted(times) and times[0] == 0.0 and times[-1] <= 300.0
+    assert all(v.origin != v.destination for v in s.vehicles)
