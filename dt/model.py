@@ -104,15 +104,14 @@ class SelfAttention(nn.Module):
 
     def step(self, x: torch.Tensor, mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
              rows: torch.Tensor, pos: torch.Tensor, every_row: bool) -> torch.Tensor:
-        """New tokens x (b, 3, C) of cache rows `rows`: their keys and values go into the ring (slots, M,
-        nh, hs) at `pos` (b, 3), then they attend over the ring under `mask` (b, 1, 3, M)."""
+        """New tokens x (b, 3, C) of cache rows `rows`: their keys and values go into the ring (slots, nh,
+        M, hs) at `pos` (b, 3), then they attend over the ring under `mask` (b, 1, 3, M)."""
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         shape = (b, t, self.n_head, c // self.n_head)
-        keys[rows[:, None], pos], values[rows[:, None], pos] = k.view(shape), v.view(shape)
+        keys[rows[:, None], :, pos], values[rows[:, None], :, pos] = k.view(shape), v.view(shape)
         past_k, past_v = (keys, values) if every_row else (keys[rows], values[rows])
-        y = F.scaled_dot_product_attention(q.view(shape).transpose(1, 2), past_k.transpose(1, 2),
-                                           past_v.transpose(1, 2), attn_mask=mask)
+        y = F.scaled_dot_product_attention(q.view(shape).transpose(1, 2), past_k, past_v, attn_mask=mask)
         return self.proj(y.transpose(1, 2).reshape(b, t, c))
 
 
@@ -199,7 +198,8 @@ class DecisionTransformer(nn.Module):
                    & (torch.div(key_idx[:, None, :], 3, rounding_mode="floor")
                       > torch.div(q_idx[:, :, None], 3, rounding_mode="floor") - self.cfg.context_k))
         allowed |= torch.arange(cache.size, device=x.device) == pos[:, :, None]  # an empty a_{-1} sees itself
-        mask = allowed[:, None]  # (b, 1, 3, M)
+        # additive (b, 1, 3, M): made once for every layer, not converted from booleans in each
+        mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill_(~allowed, float("-inf"))[:, None]
         every_row = rows.numel() == cache.rows and bool((rows == torch.arange(cache.rows)).all())
         for block, keys, values in zip(self.blocks, cache.keys, cache.values):
             x = block.step(x, mask, keys, values, rows, pos, every_row)
@@ -215,7 +215,7 @@ class KVCache:
 
     def __init__(self, cfg: DTConfig, slots: int, device: torch.device | str = "cpu") -> None:
         self.size, self.rows = 3 * cfg.context_k + 2, slots
-        shape = (slots, self.size, cfg.n_head, cfg.n_embd // cfg.n_head)
+        shape = (slots, cfg.n_head, self.size, cfg.n_embd // cfg.n_head)
         self.keys = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
         self.values = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
         self.index = torch.full((slots, self.size), NO_STEP, dtype=torch.long, device=device)

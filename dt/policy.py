@@ -65,6 +65,11 @@ class BatchedDT:
         one (a scenario with fewer vehicles than slots, or a free slot in continuous flow) shows a
         vehicle that has left (zeros, status 'left')."""
         b, n_slots = len(observations), self.model.cfg.n_slots
+        if all(len(o.status_codes) == n_slots for o in observations):  # one vehicle per slot
+            feats = state_features(torch.from_numpy(np.stack([o.state for o in observations])),
+                                   torch.from_numpy(np.stack([o.status for o in observations])),
+                                   torch.from_numpy(np.stack([o.route_pos_m for o in observations])))
+            return self.norm.states(feats).float()
         states = np.zeros((b, n_slots, 6))
         status = np.full((b, n_slots), LEFT, dtype=np.int8)
         route_pos = np.zeros((b, n_slots))
@@ -91,12 +96,17 @@ class BatchedDT:
         t = torch.tensor([h["t"] for h in hist], dtype=torch.long)
         pred = self.model.step(self.cache, torch.tensor(slots, dtype=torch.long), returns, states, prev, t)
         out = []
+        pred_np = pred.numpy().astype(float)
         for row, (h, obs) in enumerate(zip(hist, observations)):
             h["action"], h["t"] = pred[row], h["t"] + 1
+            which = h["vehicles"]
+            if len(obs.status_codes) == len(which):
+                out.append(pred_np[row])
+                continue
             accel = np.zeros(len(obs.status_codes))
-            for k, i in enumerate(h["vehicles"]):
+            for k, i in enumerate(which):
                 if i >= 0:
-                    accel[i] = float(pred[row, k])
+                    accel[i] = pred_np[row, k]
             out.append(accel)
         return out
 

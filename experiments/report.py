@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -176,7 +177,7 @@ def _trajectories(cfg: ExperimentConfig, controller: str, index: int, model: Pat
     from experiments.run import job
     from experiments.simulate import TRAJECTORY_COLUMNS
 
-    j = job(cfg, controller, model=model if controller == "dt" else None, trajectories=True, **kw)
+    j = replace(job(cfg, controller, model=model if controller == "dt" else None, trajectories=True, **kw), batch=1)
     (_, rows), = run_chunk(j, [index])
     return pd.DataFrame(rows, columns=list(TRAJECTORY_COLUMNS))
 

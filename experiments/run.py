@@ -31,8 +31,6 @@ import yaml
 from dt.dataset import write_json_atomic
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
 from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
-from sumo_bridge.env import EnvConfig
-from sumo_bridge.scenarios import ScenarioConfig
 
 
 def config_hash(obj) -> str:
@@ -62,11 +60,18 @@ class Runner:
     def _done(self, stage: str, key: str, output: Path) -> bool:
         return self.stages.get(stage) == key and output.exists()
 
+    def _start(self, stage: str, key: str, output: Path) -> None:
+        """Mark a stage as begun from `key`; what an earlier config left in `output` is removed, what an
+        interrupted run of the same config left is kept for the stage to resume from."""
+        if self.stages.get(stage) not in (None, key, f"partial:{key}"):
+            shutil.rmtree(output, ignore_errors=True)
+        self._record(stage, f"partial:{key}")
+
     def _record(self, stage: str, key: str) -> None:
         self.stages[stage] = key
         write_json_atomic(self.stages, self.stages_file)
 
-    def _say(self, text: str) -> None:
+    def say(self, text: str) -> None:
         self.log.append(text)
         if self.progress:
             print(text, flush=True)
@@ -82,12 +87,11 @@ class Runner:
 
         folder, key = self.out / "dataset", self.dataset_key()
         if not self._done("dataset", key, folder / "manifest.json"):
-            if self.stages.get("dataset") not in (None, key):
-                shutil.rmtree(folder, ignore_errors=True)  # made from another config: make it again
+            self._start("dataset", key, folder)
             start = time.perf_counter()
             generate(self.cfg, folder, None, self.workers, progress=self.progress)
             self._record("dataset", key)
-            self._say(f"dataset: {time.perf_counter() - start:.1f} s")
+            self.say(f"dataset: {time.perf_counter() - start:.1f} s")
         return folder
 
     def model_stage(self, share: float) -> tuple[str, Path]:
@@ -107,8 +111,7 @@ class Runner:
         key = self.model_key(share)
         if self._done(stage, key, folder / "checkpoint" / "model.json"):
             return folder
-        if self.stages.get(stage) not in (None, key):
-            shutil.rmtree(folder, ignore_errors=True)
+        self._start(stage, key, folder)
         n_aim = Dataset(dataset, verify=False).manifest["episodes"]["aim"]
         collision_episodes = int(round(share * n_aim))
         folder.mkdir(parents=True, exist_ok=True)
@@ -118,7 +121,7 @@ class Runner:
                                                    "train": dataclasses.asdict(c.train)},
               progress=self.progress, collision_episodes=collision_episodes)
         self._record(stage, key)
-        self._say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
+        self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")
         return folder
 
@@ -134,7 +137,7 @@ class Runner:
             episodes, _ = simulate(ev.job, self.workers, progress=self.progress)
             write_csv_atomic(episodes, path)
             self._record(stage, key)
-            self._say(f"{stage}: {len(episodes)} episodes in {time.perf_counter() - start:.1f} s")
+            self.say(f"{stage}: {len(episodes)} episodes in {time.perf_counter() - start:.1f} s")
         return pd.read_csv(path)
 
 
@@ -179,6 +182,27 @@ def drives_under_noise(controller: str) -> bool:
     return not controller.startswith("sumo-")
 
 
+def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]) -> list[Evaluation]:
+    """Every evaluation the requested tables need, each once: the DT(s) and the baselines per setting."""
+    ev = cfg.evaluate
+    wanted: dict[str, Evaluation] = {}
+    for table, names in table_settings(cfg).items():
+        for setting in names:
+            kw = settings(cfg)[setting]
+            for share in (models if table == "I" else [ev.model_share]):
+                name = f"{setting}-dt-collision-{share:.2f}"
+                stage = runner.model_stage(share)[0]
+                wanted.setdefault(name, Evaluation(name, job(cfg, "dt", model=models[share], **kw), stage))
+            for controller in ev.baselines:
+                if setting == "noise" and not drives_under_noise(controller):
+                    continue
+                if controller == "optimal" and (kw.get("vehicles", cfg.scenario.n_vehicles) > 8 or kw.get("flow")):
+                    continue  # its schedule is solved for a known, small set of vehicles
+                name = f"{setting}-{controller}"
+                wanted.setdefault(name, Evaluation(name, job(cfg, controller, **kw)))
+    return list(wanted.values())
+
+
 def run_experiment(path: Path | str, out: Path | None = None, workers: int | None = None,
                    progress: bool = True) -> Path:
     """Run the experiment file; returns the results folder."""
@@ -193,26 +217,11 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
     start = time.perf_counter()
     dataset = runner.make_dataset()
     ev = cfg.evaluate
-    shares = list(dict.fromkeys([ev.model_share, *(ev.collision_shares if "I" in ev.tables else ())]))
+    shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if "I" in ev.tables else ())])
     models = {share: runner.train_model(share, dataset) for share in shares}
-    frames = {}
-    for table, names in table_settings(cfg).items():
-        for setting in names:
-            kw = settings(cfg)[setting]
-            dt_shares = shares if table == "I" else [ev.model_share]
-            for share in dt_shares:
-                name = f"{setting}-dt-collision-{share:.2f}"
-                if name not in frames:
-                    stage = runner.model_stage(share)[0]
-                    frames[name] = runner.evaluate(Evaluation(name, job(cfg, "dt", model=models[share], **kw), stage))
-            for controller in ev.baselines:
-                name = f"{setting}-{controller}"
-                if name not in frames and (setting != "noise" or drives_under_noise(controller)):
-                    if controller == "optimal" and (kw.get("vehicles", cfg.scenario.n_vehicles) > 8 or kw.get("flow")):
-                        continue  # its schedule is solved for a known, small set of vehicles
-                    frames[name] = runner.evaluate(Evaluation(name, job(cfg, controller, **kw)))
+    frames = {e.name: runner.evaluate(e) for e in evaluations(cfg, runner, models)}
     report.write(cfg, out, frames, models[ev.model_share], runner)
-    runner._say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
+    runner.say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
     return out
 
 
@@ -222,6 +231,3 @@ def _plain(data):
     if isinstance(data, (list, tuple)):
         return [_plain(v) for v in data]
     return data
-
-
-__all__ = ["run_experiment", "job", "Runner", "Evaluation", "config_hash", "EnvConfig", "ScenarioConfig"]

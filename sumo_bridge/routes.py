@@ -6,6 +6,7 @@ xy position is interpolated on the lane's shape scaled to the lane's length, as 
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,15 +102,23 @@ def _route_path(net, network: str, origin: str, destination: str, prefix: str) -
     )
 
 
+@functools.lru_cache(maxsize=4)
+def _read_net(path: str, mtime_ns: int, size: int):
+    """A parsed net, kept for the envs of the other copies of a tiled net (parsing one of 100 copies
+    took 0.1 s, as long as the whole file): keyed by the file's path, time and size."""
+    import sumolib  # only sumo_bridge reads nets
+
+    return sumolib.net.readNet(path, withInternal=True)
+
+
 def load_routes(net_path: Path, network: str, prefix: str = "") -> dict[str, RoutePath]:
     """Every route (origin arm to a different destination arm) of a built net, by route id without the
     prefix; `prefix` picks one copy of a tiled net (its routes' ids and edges carry it)."""
-    import sumolib  # only sumo_bridge reads nets
-
     if not Path(net_path).is_file():
         raise NetworkError(f"net file not found: {net_path}")
     try:
-        net = sumolib.net.readNet(str(net_path), withInternal=True)
+        st = Path(net_path).stat()
+        net = _read_net(str(Path(net_path).resolve()), st.st_mtime_ns, st.st_size)
         arms = NETWORKS[network].arms
         return {route_id(o, d): _route_path(net, network, o, d, prefix) for o in arms for d in arms if o != d}
     except NetworkError:

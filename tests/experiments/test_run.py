@@ -100,7 +100,7 @@ def test_a_changed_evaluation_reruns_the_evaluations_only(quick, tmp_path):
     run(changed, out)
     summary = (out / "summary.md").read_text()
     assert "episodes/test-aim: 4 episodes" in summary
-    assert "dataset:" not in summary and "trained on" not in summary
+    assert "- dataset:" not in summary and "model: trained on" not in summary
     assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
     assert len(pd.read_csv(out / "episodes" / "test-aim.csv")) == 4
 
@@ -154,3 +154,30 @@ def test_a_missing_experiment_file_is_one_line(tmp_path):
     done = intersect("run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "results"))
     assert done.returncode == 2 and "experiment file not found" in done.stderr
     assert not (tmp_path / "results").exists()
+
+
+def test_an_interrupted_run_resumes_without_redoing_finished_stages(tmp_path):
+    import signal
+    import time
+
+    from tests.cli import intersect_in_background
+
+    config = tiny_copy(Path("experiments/quick.yaml"), tmp_path,
+                       train={"iterations": 3, "steps_per_iteration": 40},
+                       evaluate={"scenarios": 3, "batch": 3, "collision_shares": [0.1]})
+    out = tmp_path / "results"
+    proc = intersect_in_background("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
+    stages = out / "stages.json"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if stages.is_file() and json.loads(stages.read_text()).get("model", "").startswith("partial:"):
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert json.loads(stages.read_text())["model"].startswith("partial:")  # killed while training
+    run(config, out)
+    summary = (out / "summary.md").read_text()
+    assert "- dataset:" not in summary and "model: trained on" in summary
+    assert not json.loads(stages.read_text())["model"].startswith("partial:")
+    assert len(pd.read_csv(out / "table_I.csv")) > 0
