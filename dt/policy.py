@@ -100,7 +100,7 @@ class BatchedDT:
         for row, (h, obs) in enumerate(zip(hist, observations)):
             h["action"], h["t"] = pred[row], h["t"] + 1
             which = h["vehicles"]
-            if len(obs.status_codes) == len(which):
+            if len(obs.status_codes) == pred_np.shape[1]:  # one vehicle per slot
                 out.append(pred_np[row])
                 continue
             accel = np.zeros(len(obs.status_codes))

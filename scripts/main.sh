@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The main job: every baseline on 100 scenarios of each network; prints the table, writes results/baselines/.
+# The main job: experiments/quick.yaml end to end (dataset, Decision Transformers, every table);
+# prints the summary, writes results/quick/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
-exec .venv/bin/intersect baselines --scenarios 100 --out results/baselines "$@"
+exec .venv/bin/intersect run experiments/quick.yaml "$@"

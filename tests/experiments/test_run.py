@@ -121,14 +121,23 @@ def test_the_fcd_files_replay_the_episode_in_sumo(quick, tmp_path):
                            "--no-warnings"], cwd=cfg.parent, capture_output=True, text=True, timeout=120,
                           env={**os.environ, "SUMO_HOME": str(sumo_home())})
     assert done.returncode == 0, done.stderr
-    recorded = pd.read_xml(cfg.with_name(cfg.name.replace(".sumocfg", ".fcd.xml")), xpath=".//vehicle")
-    replayed = pd.read_xml(replay, xpath=".//vehicle")
-    assert len(replayed) >= 0.9 * len(recorded) and set(replayed["id"]) == set(recorded["id"])
-    # the replayed positions are the recorded ones
-    first = recorded.iloc[len(recorded) // 2]
-    match = replayed[(replayed["id"] == first["id"]) & ((replayed["x"] - first["x"]).abs() < 0.02)
-                     & ((replayed["y"] - first["y"]).abs() < 0.02)]
-    assert len(match) >= 1
+    recorded = fcd_positions(cfg.with_name(cfg.name.replace(".sumocfg", ".fcd.xml")))
+    replayed = fcd_positions(replay)
+    assert set(v for _, v in replayed) == set(v for _, v in recorded)
+    # every recorded position is replayed at the same time, to the file's 0.01 m
+    common = set(recorded) & set(replayed)
+    assert len(common) >= 0.9 * len(recorded)
+    assert max(max(abs(a - b) for a, b in zip(recorded[k], replayed[k])) for k in common) <= 0.011
+
+
+def fcd_positions(path: Path) -> dict[tuple[str, str], tuple[float, float]]:
+    import xml.etree.ElementTree as ET
+
+    out = {}
+    for step in ET.parse(path).getroot().iter("timestep"):
+        for v in step.iter("vehicle"):
+            out[(f"{float(step.get('time')):.2f}", v.get("id"))] = (float(v.get("x")), float(v.get("y")))
+    return out
 
 
 @pytest.mark.parametrize("content, expected", [
