@@ -46,6 +46,10 @@ class TrainConfig:
     sequence_steps: int = 0
     """Steps per training sequence; 0: twice the model's context. The sliding-window attention makes a
     sequence longer than the context train every position of it, each with its own window."""
+    change_weight: float = 1.0
+    """Loss weight of the (step, slot) entries where the expert's acceleration changes by more than
+    0.3 m/s^2 from its previous step: the decisions (start braking, start accelerating) that copying the
+    recent past cannot predict. 1: every entry alike."""
     precision: str = "auto"
     """'auto' (bf16 autocast on CUDA, and on a CPU with bf16 instructions; float32 otherwise), 'bf16'
     or 'fp32'. Rollouts always run in float32."""
@@ -60,6 +64,8 @@ class TrainConfig:
             raise ConfigError(f"train.device must be auto, cpu or cuda, got '{self.device}'")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ConfigError(f"train.precision must be auto, bf16 or fp32, got '{self.precision}'")
+        if self.change_weight < 1:
+            raise ConfigError(f"train.change_weight must be >= 1, got {self.change_weight}")
         if self.sequence_steps < 0:
             raise ConfigError(f"train.sequence_steps must be >= 0, got {self.sequence_steps}")
 
@@ -121,20 +127,26 @@ def features(arrays: dict) -> torch.Tensor:
                           torch.from_numpy(arrays["route_pos"]))
 
 
-def batch_tensors(batch: dict, norm: Normaliser, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Model inputs and the loss mask of a batch of windows: 1 for the slots driving at a real step."""
+def batch_tensors(batch: dict, norm: Normaliser, device: torch.device,
+                  change_weight: float = 1.0) -> tuple[torch.Tensor, ...]:
+    """Model inputs and the loss weights of a batch of windows: 0 for padding and slots not driving,
+    `change_weight` where the action changes from the step before (within the window), else 1."""
     states = norm.states(features(batch)).to(device)
     returns = torch.from_numpy(batch["rtg"]).unsqueeze(-1).to(device) / norm.return_scale
     actions = torch.from_numpy(batch["actions"]).to(device)
     timesteps = torch.from_numpy(batch["timesteps"]).long().to(device)
     driving = torch.from_numpy(batch["status"] == 1).to(torch.float32)
-    mask = (driving * torch.from_numpy(batch["mask"]).unsqueeze(-1)).to(device)
-    return returns, states, actions, timesteps, mask
+    mask = driving * torch.from_numpy(batch["mask"]).unsqueeze(-1)
+    if change_weight != 1.0:
+        changed = torch.zeros_like(mask, dtype=torch.bool)
+        changed[:, 1:] = (actions[:, 1:] - actions[:, :-1]).abs().cpu() > 0.3
+        mask = mask * torch.where(changed, change_weight, 1.0)
+    return returns, states, actions, timesteps, mask.to(device)
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the (step, slot) entries where `mask` is 1: driving slots at real steps.
-    The other slots' actions are ignored by the simulation, so the model is not asked for them."""
+    """Mean squared error weighted by `mask`: 0 for padding and for slots not driving (the simulation
+    ignores their actions, so the model is not asked for them)."""
     err = (pred - target) ** 2
     return (err * mask).sum() / mask.sum().clamp(min=1.0)
 
@@ -244,7 +256,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     for iteration in range(start_iteration, cfg.iterations):
         for _ in range(cfg.steps_per_iteration):
             returns, states, actions, timesteps, mask = batch_tensors(
-                data.windows(steps, cfg.batch_size, rng), norm, device)
+                data.windows(steps, cfg.batch_size, rng), norm, device, cfg.change_weight)
             with autocast:
                 pred = model(returns, states, actions, timesteps)
             loss = masked_mse(pred.float(), actions, mask)

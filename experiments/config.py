@@ -83,8 +83,9 @@ class EvaluateConfig:
     """Table IV: Poisson arrivals over all arms [vehicles/s] (above what the area can serve)."""
     max_in_area: int = 5
     """Table IV: at most this many vehicles in the network at once."""
-    batch: int = 100
-    """Decision Transformer episodes played at once."""
+    batch: int = 50
+    """Decision Transformer episodes played at once, one SUMO worker per batch (100 scenarios: 2 workers
+    busy on 2 cores)."""
     target_return: float = 0.0
     """Initial return-to-go of the Decision Transformer; 0: the mean return of its training episodes."""
 

@@ -21,6 +21,7 @@ train:
   steps_per_iteration: 500
   batch_size: 32
   sequence_steps: 40      # 2 x context: every position trains with its own sliding window
+  change_weight: 10.0     # stress the steps where AIM's acceleration changes (see TrainConfig)
   learning_rate: 0.0003
   warmup_steps: 500
   seed: 0

@@ -95,3 +95,21 @@ def test_a_missing_dataset_is_one_line(setup, tmp_path):
                      "--out", str(tmp_path / "run"))
     assert done.returncode == 2 and "manifest.json missing" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_loss_weights_drop_padding_and_parked_slots_and_stress_changes_of_action():
+    import numpy as np
+
+    from dt.train import Normaliser, batch_tensors
+
+    k, n = 4, 5
+    batch = {"states": np.zeros((1, k, n, 6), np.float32), "route_pos": np.zeros((1, k, n), np.float32),
+             "status": np.ones((1, k, n), np.int8), "rtg": np.zeros((1, k), np.float32),
+             "timesteps": np.arange(k, dtype=np.int32)[None], "mask": np.array([[1, 1, 1, 0]], np.float32),
+             "actions": np.tile(np.array([0.0, 0.0, 1.5, 1.5], np.float32)[None, :, None], (1, 1, n))}
+    batch["status"][0, :, 4] = 0  # slot 4 waits throughout
+    norm = Normaliser(np.zeros(50), np.ones(50), 1000.0, 0.0)
+    *_, plain = batch_tensors(batch, norm, torch.device("cpu"))
+    *_, weighted = batch_tensors(batch, norm, torch.device("cpu"), change_weight=10.0)
+    assert plain[0, :, 0].tolist() == [1, 1, 1, 0] and plain[0, :, 4].tolist() == [0, 0, 0, 0]
+    assert weighted[0, :, 0].tolist() == [1, 1, 10, 0] and weighted[0, :, 4].tolist() == [0, 0, 0, 0]
