@@ -22,22 +22,26 @@ def metrics_row(frame: pd.DataFrame) -> dict:
             "mean_delay_s": round(frame["mean_delay_s"].mean(), 2), "stuck_rate": round(frame["stuck"].mean(), 3)}
 
 
-def dt_name(setting: str, share: float) -> str:
-    return f"{setting}-dt-collision-{share:.2f}"
+def frame_of(cfg: ExperimentConfig, frames: dict, setting: str, controller: str) -> pd.DataFrame | None:
+    """The episodes of `controller` in `setting` (the DT: the one of evaluate.model_share), if run."""
+    from experiments.run import evaluation_name
+
+    return frames.get(evaluation_name(setting, controller, cfg.evaluate.model_share))
 
 
 def table_i(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
-    rows = [{"controller": "dt", "collision_share": s, **metrics_row(frames[dt_name("test", s)])}
+    from experiments.run import evaluation_name
+
+    rows = [{"controller": "dt", "collision_share": s, **metrics_row(frames[evaluation_name("test", "dt", s)])}
             for s in cfg.evaluate.collision_shares]
-    rows += [{"controller": c, "collision_share": float("nan"), **metrics_row(frames[f"test-{c}"])}
+    rows += [{"controller": c, "collision_share": float("nan"), **metrics_row(frame_of(cfg, frames, "test", c))}
              for c in cfg.evaluate.baselines]
     return pd.DataFrame(rows)
 
 
 def table_ii_scenarios(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     """Per scenario of the training distribution: length, return and collision of every controller."""
-    parts = {"dt": frames[dt_name("train", cfg.evaluate.model_share)]}
-    parts.update({c: frames[f"train-{c}"] for c in cfg.evaluate.baselines})
+    parts = {c: frame_of(cfg, frames, "train", c) for c in ["dt", *cfg.evaluate.baselines]}
     out = None
     for name, f in parts.items():
         f = f[["scenario", "length_s", "return", "collision"]].rename(
@@ -75,9 +79,9 @@ def table_iii(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     rows = []
     for c in ["dt", *ev.baselines]:
         for setting, noise in (("test", 0.0), ("noise", ev.speed_noise)):
-            name = dt_name(setting, ev.model_share) if c == "dt" else f"{setting}-{c}"
-            if name in frames:
-                rows.append({"controller": c, "velocity_noise": noise, **metrics_row(frames[name])})
+            f = frame_of(cfg, frames, setting, c)
+            if f is not None:
+                rows.append({"controller": c, "velocity_noise": noise, **metrics_row(f)})
     return pd.DataFrame(rows)
 
 
@@ -86,10 +90,9 @@ def table_iv(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     rows = []
     for c in ["dt", *ev.baselines]:
         for setting, label in (("test", "single interaction"), ("continuous", f"continuous, {ev.continuous_s:g} s")):
-            name = dt_name(setting, ev.model_share) if c == "dt" else f"{setting}-{c}"
-            if name not in frames:
+            f = frame_of(cfg, frames, setting, c)
+            if f is None:
                 continue
-            f = frames[name]
             rows.append({"traffic": label, "controller": c, "episodes": len(f),
                          "vehicles_per_episode": round(f["vehicles_entered"].mean(), 1),
                          "return_per_vehicle": round(f["return"].sum() / max(1, f["vehicles_entered"].sum()), 2),
@@ -107,9 +110,9 @@ def table_v(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
         kw = settings(cfg)[setting]
         label = f"{kw.get('network', cfg.env.network)}, {kw.get('vehicles', cfg.scenario.n_vehicles)} vehicles"
         for c in ["dt", *ev.baselines]:
-            name = dt_name(setting, ev.model_share) if c == "dt" else f"{setting}-{c}"
-            if name in frames:
-                rows.append({"setting": label, "controller": c, **metrics_row(frames[name])})
+            f = frame_of(cfg, frames, setting, c)
+            if f is not None:
+                rows.append({"setting": label, "controller": c, **metrics_row(f)})
     return pd.DataFrame(rows)
 
 

@@ -182,6 +182,11 @@ def drives_under_noise(controller: str) -> bool:
     return not controller.startswith("sumo-")
 
 
+def evaluation_name(setting: str, controller: str, share: float | None = None) -> str:
+    """Name of an evaluation (and of its CSV): setting and controller, and the DT's collision share."""
+    return f"{setting}-dt-collision-{share:.2f}" if controller == "dt" else f"{setting}-{controller}"
+
+
 def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]) -> list[Evaluation]:
     """Every evaluation the requested tables need, each once: the DT(s) and the baselines per setting."""
     ev = cfg.evaluate
@@ -190,7 +195,7 @@ def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]
         for setting in names:
             kw = settings(cfg)[setting]
             for share in (models if table == "I" else [ev.model_share]):
-                name = f"{setting}-dt-collision-{share:.2f}"
+                name = evaluation_name(setting, "dt", share)
                 stage = runner.model_stage(share)[0]
                 wanted.setdefault(name, Evaluation(name, job(cfg, "dt", model=models[share], **kw), stage))
             for controller in ev.baselines:
@@ -198,7 +203,7 @@ def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]
                     continue
                 if controller == "optimal" and (kw.get("vehicles", cfg.scenario.n_vehicles) > 8 or kw.get("flow")):
                     continue  # its schedule is solved for a known, small set of vehicles
-                name = f"{setting}-{controller}"
+                name = evaluation_name(setting, controller)
                 wanted.setdefault(name, Evaluation(name, job(cfg, controller, **kw)))
     return list(wanted.values())
 

@@ -161,19 +161,19 @@ class IntersectionEnv:
 
     def _admit(self) -> None:
         """Continuous flow: let in the next vehicles while the area has room (they enter next step)."""
-        cfg, pending, status = self.cfg, self.pending, self.status
+        cfg, pending = self.cfg, self.pending
         if cfg.admit_until_s and (self.step_count + 1) * cfg.dt_s > cfg.admit_until_s + 1e-9:
             self.dropped += len(pending)
             pending.clear()
             return
-        waiting_to_depart = sum(1 for i in range(len(status)) if status[i] == WAITING
-                                and self.admitted_step[i] <= self.step_count + 1)
-        room = cfg.max_in_area - len(self.driving) - waiting_to_depart
+        # every vehicle let in has either not departed yet, or is driving, or has left
+        room = cfg.max_in_area - (self.admitted - self._left)
         while pending and room > 0:
             i = pending[-1]
             if self.entry_steps[i] > self.step_count + 1 or not self._arm_clear(i):
                 return
             pending.pop()
+            self.admitted += 1
             self.admitted_step[i] = self.entry_steps[i] = self.step_count + 1
             self._next_check_step = min(self._next_check_step, self.step_count + 1)
             v = self.scenario.vehicles[i]
@@ -217,6 +217,8 @@ class IntersectionEnv:
         self.collided = [False] * n
         self.dropped = 0
         """Continuous flow: vehicles that never entered (still waiting at admit_until_s)."""
+        self.admitted = 0
+        """Continuous flow: vehicles let in so far."""
         self.collision_sumo = False
         self.collision_geometric = False
 
