@@ -46,7 +46,29 @@ class DTConfig:
     with past actions, the model reproduced braking that had begun (-1.38 against -1.43 m/s^2, teacher
     forced) but not its onset (-0.50 against -1.46), and in closed loop it never began to brake."""
 
+    state_encoder: str = "flat"
+    """How a state becomes its token. 'flat': one linear map of every slot's features at once (the
+    paper's). 'vehicles': each slot's features are embedded alike and pass through `vehicle_layers`
+    attention blocks in which the slots of one step attend to each other (shared weights, no order
+    among slots); the state token embeds their mean, and each slot's acceleration is read from the
+    state token's output together with that slot's own encoding. A rule learned for one pair of slots
+    then holds for every pair. Measured with the dt_cpu budget (`intersect imitation`, 40 scenarios):
+    it imitates AIM more closely than the flat encoder (mean error 0.12 against 0.18 m/s^2, AIM's
+    braking onsets met 0.38 against 0.11) but collides more in closed loop (0.40 against 0.26 of 300
+    test scenarios)."""
+    vehicle_layers: int = 2
+    vehicle_embd: int = 64
+    vehicle_heads: int = 4
+
     def __post_init__(self) -> None:
+        if self.state_encoder not in ("flat", "vehicles"):
+            raise ConfigError(f"model.state_encoder must be flat or vehicles, got '{self.state_encoder}'")
+        for name in ("vehicle_layers", "vehicle_embd", "vehicle_heads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"model.{name} must be >= 1, got {getattr(self, name)}")
+        if self.vehicle_embd % self.vehicle_heads:
+            raise ConfigError(f"model.vehicle_embd ({self.vehicle_embd}) must be a multiple of "
+                              f"model.vehicle_heads ({self.vehicle_heads})")
         for name in ("context_k", "n_layer", "n_head", "n_embd", "max_ep_len", "n_slots"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"model.{name} must be >= 1, got {getattr(self, name)}")
@@ -80,12 +102,12 @@ def window_mask(n_steps: int, k: int, device: torch.device | None = None) -> tor
 
 
 class SelfAttention(nn.Module):
-    def __init__(self, cfg: DTConfig) -> None:
+    def __init__(self, n_embd: int, n_head: int, p_drop: float) -> None:
         super().__init__()
-        self.n_head = cfg.n_head
-        self.qkv = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)
-        self.proj = nn.Linear(cfg.n_embd, cfg.n_embd)
-        self.p_drop = cfg.dropout
+        self.n_head = n_head
+        self.qkv = nn.Linear(n_embd, 3 * n_embd)
+        self.proj = nn.Linear(n_embd, n_embd)
+        self.p_drop = p_drop
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """x (B, T, C); mask None (causal) or boolean (T, T), True where a token may attend."""
@@ -118,12 +140,12 @@ class SelfAttention(nn.Module):
 class Block(nn.Module):
     """Pre-LayerNorm transformer block, as in GPT-2."""
 
-    def __init__(self, cfg: DTConfig) -> None:
+    def __init__(self, n_embd: int, n_head: int, p_drop: float) -> None:
         super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(cfg.n_embd), nn.LayerNorm(cfg.n_embd)
-        self.attn = SelfAttention(cfg)
-        self.fc, self.out = nn.Linear(cfg.n_embd, 4 * cfg.n_embd), nn.Linear(4 * cfg.n_embd, cfg.n_embd)
-        self.p_drop = cfg.dropout
+        self.ln1, self.ln2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
+        self.attn = SelfAttention(n_embd, n_head, p_drop)
+        self.fc, self.out = nn.Linear(n_embd, 4 * n_embd), nn.Linear(4 * n_embd, n_embd)
+        self.p_drop = p_drop
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         x = x + self.attn(self.ln1(x), mask)
@@ -141,13 +163,22 @@ class DecisionTransformer(nn.Module):
         self.cfg = cfg
         d = cfg.n_embd
         self.embed_return = nn.Linear(1, d)
-        self.embed_state = nn.Linear(cfg.state_dim, d)
         self.embed_action = nn.Linear(cfg.n_slots, d)
         self.embed_timestep = nn.Embedding(cfg.max_ep_len, d)
         self.embed_ln = nn.LayerNorm(d)
-        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.blocks = nn.ModuleList(Block(d, cfg.n_head, cfg.dropout) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
-        self.predict_action = nn.Linear(d, cfg.n_slots)
+        if cfg.state_encoder == "vehicles":
+            dv = cfg.vehicle_embd
+            self.embed_vehicle = nn.Linear(FEATURES_PER_SLOT, dv)
+            self.vehicle_blocks = nn.ModuleList(Block(dv, cfg.vehicle_heads, cfg.dropout)
+                                                for _ in range(cfg.vehicle_layers))
+            self.ln_vehicle = nn.LayerNorm(dv)
+            self.embed_state = nn.Linear(dv, d)
+            self.predict_action = nn.Sequential(nn.Linear(d + dv, d), nn.GELU(), nn.Linear(d, 1))
+        else:
+            self.embed_state = nn.Linear(cfg.state_dim, d)
+            self.predict_action = nn.Linear(d, cfg.n_slots)
         self.apply(self._init_weights)
 
     @staticmethod
@@ -160,8 +191,28 @@ class DecisionTransformer(nn.Module):
     def _time(self, timesteps: torch.Tensor) -> torch.Tensor:
         return self.embed_timestep(timesteps.clamp(0, self.cfg.max_ep_len - 1))
 
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.predict_action(self.ln_f(x))) * self.cfg.accel_limit_mps2
+    def _encode_states(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(..., state_dim) -> state token embeddings (..., C) and, with the vehicle encoder, every
+        slot's encoding (..., n_slots, vehicle_embd)."""
+        if self.cfg.state_encoder == "flat":
+            return self.embed_state(states), None
+        lead, n = states.shape[:-1], self.cfg.n_slots
+        v = self.embed_vehicle(states.reshape(-1, n, FEATURES_PER_SLOT))  # (N, n_slots, dv)
+        every = torch.ones(n, n, dtype=torch.bool, device=states.device)  # slots attend to each other
+        for block in self.vehicle_blocks:
+            v = block(v, every)
+        v = self.ln_vehicle(v).reshape(*lead, n, -1)
+        return self.embed_state(v.mean(dim=-2)), v
+
+    def _head(self, x: torch.Tensor, vehicles: torch.Tensor | None) -> torch.Tensor:
+        """Accelerations (..., n_slots) from state token outputs (..., C) and slot encodings."""
+        h = self.ln_f(x)
+        if vehicles is None:
+            out = self.predict_action(h)
+        else:
+            h = h.unsqueeze(-2).expand(*vehicles.shape[:-1], h.shape[-1])
+            out = self.predict_action(torch.cat([h, vehicles], dim=-1)).squeeze(-1)
+        return torch.tanh(out) * self.cfg.accel_limit_mps2
 
     def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
                 timesteps: torch.Tensor) -> torch.Tensor:
@@ -172,13 +223,14 @@ class DecisionTransformer(nn.Module):
         if not self.cfg.past_actions:
             actions = torch.zeros_like(actions)
         time_emb = self._time(timesteps)  # (B, L, C)
-        tokens = torch.stack([self.embed_return(returns) + time_emb, self.embed_state(states) + time_emb,
+        state_emb, vehicles = self._encode_states(states)
+        tokens = torch.stack([self.embed_return(returns) + time_emb, state_emb + time_emb,
                               self.embed_action(actions) + time_emb], dim=2)  # (B, L, 3, C)
         x = dropout(self.embed_ln(tokens.reshape(b, 3 * n, -1)), self.cfg.dropout, self.training)
         mask = window_mask(n, self.cfg.context_k, x.device)
         for block in self.blocks:
             x = block(x, mask)
-        return self._head(x.reshape(b, n, 3, -1)[:, :, 1])
+        return self._head(x.reshape(b, n, 3, -1)[:, :, 1], vehicles)
 
     def step(self, cache: KVCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
              prev_actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -187,9 +239,10 @@ class DecisionTransformer(nn.Module):
         returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
         if not self.cfg.past_actions:
             prev_actions = torch.zeros_like(prev_actions)
+        state_emb, vehicles = self._encode_states(states)
         x = self.embed_ln(torch.stack([self.embed_action(prev_actions) + self._time((t - 1).clamp(min=0)),
                                        self.embed_return(returns) + self._time(t),
-                                       self.embed_state(states) + self._time(t)], dim=1))  # (b, 3, C)
+                                       state_emb + self._time(t)], dim=1))  # (b, 3, C)
         q_idx = 3 * t[:, None] + torch.arange(-1, 2, device=x.device)  # (b, 3) token indices a_{t-1}, R_t, s_t
         pos = torch.remainder(q_idx, cache.size)  # their places in the ring
         cache.index[rows[:, None], pos] = torch.where(q_idx >= 0, q_idx, torch.full_like(q_idx, NO_STEP))
@@ -203,7 +256,7 @@ class DecisionTransformer(nn.Module):
         every_row = rows.numel() == cache.rows and bool((rows == torch.arange(cache.rows)).all())
         for block, keys, values in zip(self.blocks, cache.keys, cache.values):
             x = block.step(x, mask, keys, values, rows, pos, every_row)
-        return self._head(x[:, 2])
+        return self._head(x[:, 2], vehicles)
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

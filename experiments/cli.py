@@ -12,7 +12,7 @@ import pandas as pd
 
 from experiments.config import check_runnable, load_experiment
 from experiments.generate import generate
-from experiments.registry import BASELINES, CONTROLLERS
+from experiments.registry import BASELINES, CONTROLLERS, make_controller
 from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
 from experiments.tables import format_table, summary_table
 from networks import NETWORKS
@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    imi = sub.add_parser("imitation", help="compare a trained model with AIM step by step on AIM's own runs")
+    imi.add_argument("--model", required=True, help="trained model folder")
+    imi.add_argument("--config", type=Path, default=None,
+                     help="experiment YAML file whose env, scenario and aim sections to use (default: defaults)")
+    imi.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
+    imi.add_argument("--seed", type=int, default=0, help="scenario seed")
+    imi.add_argument("--stream", default="test", help="scenario stream: 'test' (default) or 'train'")
     run = sub.add_parser("run", help="run an experiment file end to end: generate, train, evaluate, report")
     run.add_argument("config", type=Path, help="experiment YAML file, e.g. experiments/quick.yaml")
     run.add_argument("--out", type=Path, default=None, help="results folder (default: results/<experiment name>)")
@@ -160,6 +167,25 @@ def cmd_train(args: argparse.Namespace) -> None:
           f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
 
 
+def cmd_imitation(args: argparse.Namespace) -> None:
+    import torch
+
+    from experiments.imitation import imitation
+
+    if args.stream not in ("test", "train"):
+        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: test, train)")
+    if args.scenarios < 1:
+        raise ConfigError(f"--scenarios must be >= 1, got {args.scenarios}")
+    torch.set_num_threads(1)
+    make_controller("dt", args.model)  # a missing or unreadable model: one line, before SUMO starts
+    kwargs = {}
+    if args.config is not None:
+        cfg = load_experiment(args.config)
+        kwargs = {"env": cfg.env, "aim": cfg.aim, "scenario": cfg.scenario}
+    report = imitation(args.model, args.scenarios, stream=args.stream, seed=args.seed, **kwargs)
+    print(format_table(pd.DataFrame([report.row()])))
+
+
 def cmd_run(args: argparse.Namespace) -> None:
     from experiments.run import run_experiment
 
@@ -171,7 +197,8 @@ def cmd_run(args: argparse.Namespace) -> None:
     run_experiment(args.config, out, args.workers, progress=not args.quiet)
 
 
-COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate, "train": cmd_train}
+COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate,
+            "train": cmd_train, "imitation": cmd_imitation}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

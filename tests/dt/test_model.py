@@ -1,13 +1,17 @@
 """The Decision Transformer's shapes, causality and token order: pure torch, no SUMO."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
 from dt.model import DecisionTransformer, DTConfig, KVCache, state_features, window_mask
 from dt.train import masked_mse
+from sumo_bridge.errors import ConfigError
 
 CFG = DTConfig(context_k=8, n_layer=2, n_head=2, n_embd=32, dropout=0.0, max_ep_len=100)
+ENCODERS = {"flat": CFG, "vehicles": replace(CFG, state_encoder="vehicles", vehicle_embd=16, vehicle_heads=2)}
 
 
 def inputs(b: int = 2, k: int = 8, seed: int = 0):
@@ -16,10 +20,17 @@ def inputs(b: int = 2, k: int = 8, seed: int = 0):
             torch.randn(b, k, CFG.n_slots, generator=g), torch.randint(0, 100, (b, k), generator=g))
 
 
-@pytest.fixture
-def model():
+@pytest.fixture(params=sorted(ENCODERS))
+def model(request):
+    """The model with each state encoder: every test of the token layout holds for both. Weights larger
+    than at initialisation, so that every input's influence on a prediction is well above rounding."""
     torch.manual_seed(0)
-    return DecisionTransformer(CFG).eval()
+    m = DecisionTransformer(ENCODERS[request.param]).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            if p.dim() > 1:
+                p.normal_(0.0, 0.1)
+    return m
 
 
 def test_shapes_and_action_range(model):
@@ -112,9 +123,10 @@ def test_masked_loss_ignores_padding_and_slots_not_driving():
     assert masked_mse(pred, target, mask).item() == pytest.approx(1.0)
 
 
-def test_a_tiny_dataset_is_overfit_to_near_zero_loss():
+@pytest.mark.parametrize("encoder", sorted(ENCODERS))
+def test_a_tiny_dataset_is_overfit_to_near_zero_loss(encoder):
     torch.manual_seed(0)
-    m = DecisionTransformer(CFG).train()
+    m = DecisionTransformer(ENCODERS[encoder]).train()
     r, s, a, t = inputs(b=4)
     a = torch.tanh(a)  # reachable targets inside the +-1.5 output range
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
@@ -137,3 +149,26 @@ def test_without_past_actions_the_action_inputs_change_nothing():
     with torch.no_grad():
         first = m.step(cache, torch.tensor([0, 1]), r[:, 0], s[:, 0], a[:, 0] * 0, torch.zeros(2, dtype=torch.long))
     assert torch.allclose(first, m(r[:, :1], s[:, :1], a[:, :1], torch.zeros(2, 1, dtype=torch.long))[:, 0], atol=1e-6)
+
+
+def test_the_vehicle_encoder_treats_every_slot_alike():
+    # Permuting the slots of every state permutes the predicted accelerations the same way (the flat
+    # encoder, one weight per slot and feature, does not).
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    r, s, a, t = inputs()
+    s_perm = s.view(2, 8, 5, -1)[:, :, perm].reshape(2, 8, -1)
+    for name, equivariant in (("vehicles", True), ("flat", False)):
+        torch.manual_seed(0)
+        m = DecisionTransformer(replace(ENCODERS[name], past_actions=False)).eval()
+        with torch.no_grad():
+            for p in m.parameters():
+                p.normal_(0.0, 0.3)
+        same = torch.allclose(m(r, s_perm, a, t), m(r, s, a, t)[..., perm], atol=1e-5)
+        assert same == equivariant, name
+
+
+def test_an_unknown_state_encoder_is_refused():
+    with pytest.raises(ConfigError, match="state_encoder"):
+        DTConfig(state_encoder="graph")
+    with pytest.raises(ConfigError, match="vehicle_embd"):
+        DTConfig(state_encoder="vehicles", vehicle_embd=30, vehicle_heads=4)

@@ -28,9 +28,10 @@ model:
 
 
 
-def test_train_then_simulate_end_to_end(tmp_path):
+@pytest.mark.parametrize("encoder", ["flat", "vehicles"])
+def test_train_then_simulate_end_to_end(tmp_path, encoder):
     cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(CONFIG)
+    cfg.write_text(CONFIG + f"  state_encoder: {encoder}\n  vehicle_embd: 8\n  vehicle_heads: 2\n")
     generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
     run = tmp_path / "run"
     assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
@@ -46,6 +47,16 @@ def test_train_then_simulate_end_to_end(tmp_path):
     assert len(episodes) == 6 and (episodes["controller"] == "dt").all()
     assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
     assert outs[0] == outs[1]  # a batch is fixed by --batch, so results do not depend on the workers
+    done = intersect("imitation", "--model", str(run), "--config", str(cfg), "--scenarios", "2")
+    assert done.returncode == 0, done.stderr
+    header, _, row = done.stdout.strip().splitlines()
+    values = dict(zip(header.strip("| ").split(" | "), row.strip("| ").split(" | ")))
+    assert int(values["steps"]) > 100 and 0 <= float(values["mae_mps2"]) <= 3.0
+
+
+def test_imitation_of_a_missing_model_is_one_line(tmp_path):
+    done = intersect("imitation", "--model", str(tmp_path / "none"), "--scenarios", "2")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "no trained model" in done.stderr
 
 
 def test_dt_without_a_model_is_one_line(tmp_path):
