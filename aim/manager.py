@@ -254,3 +254,74 @@ class AimController:
         # Fastest next speed v' from which braking at b still stops within the room left after this step.
         v_safe = max(0.0, -b * dt / 2 + math.sqrt((b * dt / 2) ** 2 + 2 * b * max(room, 0.0)) - b * dt)
         return (min(v_safe, ctx.v_max_mps) - obs.speed[i]) / dt
+
+
+class AimReplanController(AimController):
+    """AIM whose reservations are rebuilt from the current state at every step, so that what it does
+    is a function of the state alone (no grant or refusal remembered from an earlier step).
+
+    Each step: every vehicle that can no longer stop before the entry line (braking at the limit)
+    reserves its plan of accelerating from now, unconditionally; then the others, nearest to the box
+    first and only the front-most unreserved one per arm, ask for the same plan, and get it if no tile
+    is held then and they keep their distance on shared lanes. Whoever gets none approaches as in AIM,
+    able to stop before the line. A vehicle granted a plan accelerates, so the plan it reserves the
+    next step is the one it reserved before; a vehicle refused that can still stop does. There is no
+    hold-the-speed proposal: a vehicle holding a speed could not tell, from its state, which plan it is
+    on once it cannot stop any more.
+    """
+
+    name = "aim-replan"
+
+    def reset(self, context: EpisodeContext) -> None:
+        super().reset(context)
+        self._held: list[tuple[np.ndarray, np.ndarray]] = []
+        """The (step, tile) cells reserved at the last step, cleared at the next."""
+
+    def act(self, obs: Observation) -> np.ndarray:
+        dt, lim = self.ctx.dt_s, self.ctx.accel_limit_mps2
+        step = int(round(obs.time_s / dt))
+        for steps, tiles in self._held:
+            self.table.owner[steps, tiles] = -1
+        self._held = []
+        self.plans = [None] * len(self.plans)
+        driving = [i for i, st in enumerate(obs.status_codes) if st == DRIVING]
+        committed = {i for i in driving if not self._can_stop(i, obs)}
+        for i in committed:
+            self._hold(i, self._accelerate_plan(i, obs, step))
+        blocked_arms = set()
+        for i in sorted((i for i in driving if i not in committed), key=lambda i: -obs.route_pos[i]):
+            arm = self.ctx.routes[i].origin
+            if arm in blocked_arms:
+                continue
+            plan = self._accelerate_plan(i, obs, step)
+            steps, tiles = tile_cells(plan, self.cover[i], self.buffer_steps)
+            if self.table.is_free(steps, tiles) and self._spaced(i, plan):
+                self._hold(i, plan, (steps, tiles))
+            else:
+                blocked_arms.add(arm)
+        accel = [0.0] * len(self.plans)
+        for i in driving:
+            plan = self.plans[i]
+            a = (plan.speed_list[1] - obs.speed[i]) / dt if plan is not None else self._approach(i, obs, driving)
+            accel[i] = lim if a > lim else (-lim if a < -lim else a)
+        return np.array(accel)
+
+    def _can_stop(self, i: int, obs: Observation) -> bool:
+        room = self.ctx.routes[i].box_entry_m - self.cfg.stop_margin_m - obs.route_pos[i]
+        return room > 0 and obs.speed[i] ** 2 / (2 * self.ctx.accel_limit_mps2) <= room + 1e-6
+
+    def _accelerate_plan(self, i: int, obs: Observation, step: int) -> Plan:
+        route, ctx = self.ctx.routes[i], self.ctx
+        pos = obs.route_pos[i]
+        v, s = play_forward(pos, obs.speed[i], pos, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
+        return Plan(step, v, s)
+
+    def _hold(self, i: int, plan: Plan, cells: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        steps, tiles = cells if cells is not None else tile_cells(plan, self.cover[i], self.buffer_steps)
+        self.table.reserve(steps, tiles, i)
+        self._held.append((steps, tiles))
+        self.plans[i] = plan
+
+
+EXPERTS: dict[str, type[AimController]] = {"aim": AimController, "aim-replan": AimReplanController}
+"""The managers a dataset can be made with (`dataset.expert`), by name."""

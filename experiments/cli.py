@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     imi = sub.add_parser("imitation", help="compare a trained model with AIM step by step on AIM's own runs")
     imi.add_argument("--model", required=True, help="trained model folder")
     imi.add_argument("--config", type=Path, default=None,
-                     help="experiment YAML file whose env, scenario and aim sections to use (default: defaults)")
+                     help="experiment YAML whose env, scenario, aim and dataset.expert to use (default: AIM's)")
     imi.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
     imi.add_argument("--seed", type=int, default=0, help="scenario seed")
     imi.add_argument("--stream", default="test", help="scenario stream: 'test' (default) or 'train'")
@@ -181,7 +181,7 @@ def cmd_imitation(args: argparse.Namespace) -> None:
     kwargs = {}
     if args.config is not None:
         cfg = load_experiment(args.config)
-        kwargs = {"env": cfg.env, "aim": cfg.aim, "scenario": cfg.scenario}
+        kwargs = {"env": cfg.env, "aim": cfg.aim, "scenario": cfg.scenario, "expert": cfg.dataset.expert}
     report = imitation(args.model, args.scenarios, stream=args.stream, seed=args.seed, **kwargs)
     print(format_table(pd.DataFrame([report.row()])))
 

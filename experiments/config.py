@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from aim.manager import AimConfig
+from aim.manager import EXPERTS, AimConfig
 from dt.model import DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
@@ -39,8 +39,13 @@ class DatasetConfig:
     episodes: int = 0
     """0: collision_free_per_combination episodes per entry combination; else this many episodes in
     all, with the same collision share (for small datasets)."""
+    expert: str = "aim"
+    """The collision-free controller of the data: 'aim' (the paper's) or 'aim-replan' (AIM rebuilt
+    from the state every step, so its actions are a function of the state)."""
 
     def __post_init__(self) -> None:
+        if self.expert not in EXPERTS:
+            raise ConfigError(f"dataset.expert must be one of {', '.join(EXPERTS)}, got '{self.expert}'")
         if self.collision_free_per_combination < 0 or self.seed < 0:
             raise ConfigError("collision_free_per_combination and seed must be >= 0")
         if not 0 <= self.collision_share <= 10:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from aim.manager import AimConfig, AimController
+from aim.manager import EXPERTS, AimConfig, AimController
 from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, DatasetError, ShardData, verify_shard,
                         write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, resolved
@@ -87,8 +87,8 @@ def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> t
     raise DatasetError(f"no collision in {tries} uncoordinated scenarios for collision episode {c}")
 
 
-_AIM: dict[AimConfig, AimController] = {}
-"""This process's AIM manager per config: its route coverage is computed once."""
+_AIM: dict[tuple[str, AimConfig], AimController] = {}
+"""This process's AIM manager per expert and config: its route coverage is computed once."""
 
 
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
@@ -96,9 +96,10 @@ def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
     env = _env(cfg)
     controller = None
     if spec.source == "aim":
-        if cfg.aim not in _AIM:
-            _AIM[cfg.aim] = AimController(cfg.aim)
-        controller = _AIM[cfg.aim]
+        key = (cfg.dataset.expert, cfg.aim)
+        if key not in _AIM:
+            _AIM[key] = EXPERTS[cfg.dataset.expert](cfg.aim)
+        controller = _AIM[key]
     records = []
     for e in range(spec.first, spec.first + spec.count):
         if spec.source == "aim":

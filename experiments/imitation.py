@@ -1,9 +1,10 @@
 """How closely a trained Decision Transformer imitates AIM on AIM's own trajectories.
 
-AIM drives every episode; at every step the model is also asked what it would do (its return-to-go
-falling by the observed rewards as in a rollout), and its answer is compared with AIM's command for
-each vehicle that is driving. This separates how well the model fits its expert (here) from what
-its own mistakes lead to in closed loop (`intersect simulate --controller dt`).
+AIM (or the dataset's expert, `aim-replan`) drives every episode; at every step the model is also
+asked what it would do (its return-to-go falling by the observed rewards as in a rollout), and its
+answer is compared with the expert's command for each vehicle that is driving. This separates how
+well the model fits its expert (here) from what its own mistakes lead to in closed loop
+(`intersect simulate --controller dt`).
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aim.manager import AimConfig, AimController
+from aim.manager import EXPERTS, AimConfig
 from dt.policy import DTController
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import run_episode
@@ -63,9 +64,11 @@ class ImitationReport:
 
 
 def imitation(model_path: str, scenarios: int, env: EnvConfig = EnvConfig(), aim: AimConfig = AimConfig(),
-              scenario: ScenarioConfig = ScenarioConfig(), stream: str = "test", seed: int = 0) -> ImitationReport:
-    """Play `scenarios` scenarios with AIM in this process and compare the model with it step by step."""
-    return compare(AimController(aim), DTController(model_path), scenarios, env, scenario, stream, seed)
+              scenario: ScenarioConfig = ScenarioConfig(), stream: str = "test", seed: int = 0,
+              expert: str = "aim") -> ImitationReport:
+    """Play `scenarios` scenarios with the expert ('aim' or 'aim-replan') in this process and compare
+    the model with it step by step."""
+    return compare(EXPERTS[expert](aim), DTController(model_path), scenarios, env, scenario, stream, seed)
 
 
 def compare(expert: Controller, learner: Controller, scenarios: int, env: EnvConfig,

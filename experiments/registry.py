@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from aim.manager import AimController
+from aim.manager import AimController, AimReplanController
 from aim.optimal import OptimalController
 from sumo_bridge.controllers import SumoRules, Uncoordinated
 from sumo_bridge.errors import ConfigError
@@ -12,6 +12,7 @@ from sumo_bridge.types import Controller
 CONTROLLERS: dict[str, Callable[[], Controller]] = {
     "uncoordinated": Uncoordinated,
     "aim": AimController,
+    "aim-replan": AimReplanController,
     "optimal": OptimalController,
     "sumo-priority": lambda: SumoRules("sumo-priority", "priority"),
     "sumo-right-before-left": lambda: SumoRules("sumo-right-before-left", "right_before_left"),

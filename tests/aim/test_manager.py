@@ -54,13 +54,38 @@ def test_bad_aim_values_are_refused():
 
 
 @pytest.mark.sumo
+@pytest.mark.parametrize("controller", ["aim", "aim-replan"])
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
 @pytest.mark.parametrize("vehicles", [3, 5, 8])
-def test_aim_is_collision_free_and_never_stuck(network, vehicles):
-    job = SimulateJob(controller="aim", scenarios=60, seed=11, env=EnvConfig(network=network),
+def test_aim_is_collision_free_and_never_stuck(network, vehicles, controller):
+    job = SimulateJob(controller=controller, scenarios=60, seed=11, env=EnvConfig(network=network),
                       scenario=ScenarioConfig(n_vehicles=vehicles))
     episodes, _ = simulate(job, workers=2, progress=False)
     assert episodes["collision"].sum() == 0
     assert not episodes["stuck"].any() and (episodes["vehicles_left"] == vehicles).all()
     assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
     assert episodes["mean_delay_s"].mean() > 0  # it does make vehicles wait
+
+
+@pytest.mark.sumo
+def test_replanning_aim_acts_on_the_state_alone():
+    # A fresh manager shown any one observation of an episode commands what the one that drove the
+    # whole episode commanded there; the paper's AIM, which remembers its grants, does not.
+    from aim.manager import AimController, AimReplanController
+    from sumo_bridge.env import IntersectionEnv
+    from sumo_bridge.episode import run_episode
+    from sumo_bridge.scenarios import make_scenario
+
+    env = IntersectionEnv(EnvConfig(), "priority")
+    differs = {}
+    for kind in (AimReplanController, AimController):
+        differs[kind.name] = 0
+        for index in range(4):
+            record = run_episode(env, kind(), make_scenario("four_way", ScenarioConfig(), "test", 3, index))
+            fresh = kind()
+            for t, obs in enumerate(record.observations[:-1]):
+                fresh.reset(env.context)
+                driving = obs.status == 1
+                differs[kind.name] += int(not np.allclose(fresh.act(obs)[driving], record.actions_mps2[t][driving]))
+    assert differs["aim-replan"] == 0
+    assert differs["aim"] > 0

@@ -77,6 +77,7 @@ def test_a_dataset_from_another_config_is_refused_and_left_alone(tmp_path, confi
     ("scenario:\n  n_vehicles: 20\n", "vehicles must be between 1 and 12"),
     ("env: [1, 2\n", "not valid YAML"),
     ("aim:\n  tile_m: -1\n", "aim.tile_m must be > 0"),
+    ("dataset:\n  expert: optimal\n", "dataset.expert must be one of aim, aim-replan"),
 ])
 def test_bad_experiment_files_are_one_line_errors_and_write_nothing(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
@@ -99,3 +100,22 @@ def test_every_experiment_file_in_the_repo_validates():
 
     for path in sorted(Path("experiments").glob("*.yaml")):
         load_experiment(path)
+
+
+def test_the_replanning_expert_makes_its_own_data(tmp_path):
+    # Same scenarios, another expert: the AIM episodes differ, and aim-replan's crossings are quicker.
+    import numpy as np
+
+    from dt.dataset import Dataset
+
+    lengths = {}
+    for expert in ("aim", "aim-replan"):
+        path = tmp_path / f"{expert}.yaml"
+        path.write_text(CONFIG.replace("collision_share: 0.25", "collision_share: 0.0") + f"  expert: {expert}\n")
+        done = intersect("generate", "--config", str(path), "--episodes", "10", "--out", str(tmp_path / expert),
+                         "--no-progress")
+        assert done.returncode == 0, done.stderr
+        lengths[expert] = Dataset(tmp_path / expert).lengths()
+    assert len(lengths["aim"]) == len(lengths["aim-replan"]) == 10
+    assert not np.array_equal(lengths["aim"], lengths["aim-replan"])
+    assert lengths["aim-replan"].sum() < lengths["aim"].sum()
