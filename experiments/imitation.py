@@ -96,7 +96,7 @@ def _onsets(steps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """One episode's pairs stacked, and which of them are a vehicle's first braking step after a step
     without braking (or after entering)."""
     braking_before: set[int] = set()
-    rows, onset = [], []
+    onset = []
     for step in steps:
         now = set()
         for vehicle, expert, _ in step:
@@ -105,5 +105,4 @@ def _onsets(steps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
             if brakes:
                 now.add(int(vehicle))
         braking_before = now
-        rows.append(step)
-    return np.concatenate(rows), np.array(onset, dtype=bool)
+    return np.concatenate(steps), np.array(onset, dtype=bool)
