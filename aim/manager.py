@@ -40,13 +40,17 @@ class AimConfig:
     """Least bumper-to-bumper gap to a vehicle ahead on the same lane [m]."""
     sample_m: float = 0.05
     """Spacing of the footprint samples that map a route to tiles [m]."""
+    approach_decel_mps2: float = 0.0
+    """Deceleration a vehicle without a reservation plans its stop before the entry line with; 0: the
+    acceleration limit (AIM's: full speed until braking at the limit is needed). Lower starts braking
+    earlier and more gently, so a vehicle that brakes late can still stop (margin for an imitator)."""
 
     def __post_init__(self) -> None:
         for name in ("tile_m", "retry_interval_s", "sample_m"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"aim.{name} must be > 0, got {getattr(self, name)}")
         for name in ("static_buffer_m", "time_buffer_inner_s", "time_buffer_edge_s", "stop_margin_m",
-                     "follow_gap_m"):
+                     "follow_gap_m", "approach_decel_mps2"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"aim.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -244,13 +248,13 @@ class AimController:
 
     def _approach(self, i: int, obs: Observation, driving: list[int]) -> float:
         """Acceleration of a vehicle without a reservation: as fast as allowed while it can still stop
-        before the entry line and behind the vehicle ahead on its arm."""
+        before the entry line and behind the vehicle ahead on its arm, braking at `approach_decel_mps2`."""
         ctx, route = self.ctx, self.ctx.routes[i]
         room = route.box_entry_m - self.cfg.stop_margin_m - obs.route_pos[i]
         for j in driving:
             if j != i and ctx.routes[j].origin == route.origin and obs.route_pos[j] > obs.route_pos[i]:
                 room = min(room, obs.route_pos[j] - ctx.vehicle_length_m - self.cfg.follow_gap_m - obs.route_pos[i])
-        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        b, dt = min(self.cfg.approach_decel_mps2 or ctx.accel_limit_mps2, ctx.accel_limit_mps2), ctx.dt_s
         # Fastest next speed v' from which braking at b still stops within the room left after this step.
         v_safe = max(0.0, -b * dt / 2 + math.sqrt((b * dt / 2) ** 2 + 2 * b * max(room, 0.0)) - b * dt)
         return (min(v_safe, ctx.v_max_mps) - obs.speed[i]) / dt

@@ -7,14 +7,16 @@ Layout of a dataset folder:
         states.npy           (T, n, 6) float32   per step: the paper's state of every vehicle slot
         status.npy           (T, n)    int8      0 not yet entered, 1 driving, 2 left
         route_pos.npy        (T, n)    float32   front bumper's distance along its route [m]
-        actions.npy          (T, n)    float32   commanded accelerations [m/s^2]
+        actions.npy          (T, n)    float32   commanded accelerations [m/s^2] (rollouts: the expert's)
         rewards.npy          (T,)      float32
         timesteps.npy        (T,)      int32     step index within the episode
         episodes.npy         (E,)      structured: offset, length, collision, source, seed, index, return
         checksum             sha256 of the files above, in this order
 
 T counts the steps of every episode of the shard end to end; episode e is rows
-offset[e] .. offset[e] + length[e] - 1. A shard is written under a temporary name and renamed, so a
+offset[e] .. offset[e] + length[e] - 1. An episode of source 'rollout' (DAgger, `experiments/dagger.py`)
+was driven by a model: its actions are what the expert commanded in those states, and its `return` is
+the return-to-go the model started from, so that its returns-to-go are the ones the model was given. A shard is written under a temporary name and renamed, so a
 shard folder that exists is complete; its checksum is checked again when the dataset is opened.
 """
 from __future__ import annotations
@@ -32,7 +34,7 @@ from sumo_bridge.errors import SimulationError
 
 FORMAT_VERSION = 2
 ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes")
-SOURCES = {"aim": 0, "uncoordinated": 1}
+SOURCES = {"aim": 0, "uncoordinated": 1, "rollout": 2}
 EPISODE_DTYPE = np.dtype([("offset", "<i8"), ("length", "<i4"), ("collision", "u1"), ("source", "u1"),
                           ("seed", "<i8"), ("index", "<i8"), ("return", "<f8")])
 
@@ -166,7 +168,8 @@ class Dataset:
         """`batch` random windows of `k` consecutive steps, episodes drawn in proportion to their length.
 
         A window that starts less than k steps from its episode's end is padded at the end; `mask` is 1 on
-        real steps. Returns-to-go are computed within the episode: rtg[t] = sum of rewards from t on.
+        real steps. Returns-to-go are computed within the episode: rtg[t] = sum of rewards from t on, or
+        for a rollout the return it started from less the rewards before t (what the model was given).
         """
         eps = rng.choice(self.n_episodes, size=batch, p=self._window_p)
         n_slots, n_feat = self.shards[0]["states"].shape[1:]
@@ -183,8 +186,12 @@ class Dataset:
             stop = min(start + k, length)
             rows = slice(offset + start, offset + stop)
             m = stop - start
-            rewards = np.asarray(shard["rewards"][offset + start:offset + length], dtype=np.float64)
-            out["rtg"][b, :m] = np.cumsum(rewards[::-1])[::-1][:m]
+            if meta["source"] == SOURCES["rollout"]:
+                rewards = np.asarray(shard["rewards"][offset:offset + stop], dtype=np.float64)
+                out["rtg"][b, :m] = (float(meta["return"]) - np.concatenate(([0.0], np.cumsum(rewards[:-1]))))[start:]
+            else:
+                rewards = np.asarray(shard["rewards"][offset + start:offset + length], dtype=np.float64)
+                out["rtg"][b, :m] = np.cumsum(rewards[::-1])[::-1][:m]
             for name in ("states", "status", "route_pos", "actions", "timesteps"):
                 out[name][b, :m] = shard[name][rows]
             out["mask"][b, :m] = 1.0

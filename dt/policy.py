@@ -16,13 +16,17 @@ from dt.train import load_model
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
 
-_MODELS: dict[str, tuple] = {}
-"""Models loaded in this process, by path: each worker reads a model file once."""
+_MODELS: dict[tuple[str, int], tuple] = {}
+"""Models loaded in this process, by path and weights file time: each worker reads a model file once,
+and a checkpoint replaced since (training goes on: DAgger) is read again."""
 
 
 def _model(model_path: str | Path) -> tuple:
-    key = str(Path(model_path).resolve())
+    path = Path(model_path).resolve()
+    weights = (path / "checkpoint" if (path / "checkpoint").is_dir() else path) / "model.safetensors"
+    key = (str(path), weights.stat().st_mtime_ns if weights.is_file() else -1)
     if key not in _MODELS:
+        _MODELS.clear()
         _MODELS[key] = load_model(model_path)
     return _MODELS[key]
 

@@ -255,23 +255,56 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     model.train()
     for iteration in range(start_iteration, cfg.iterations):
         for _ in range(cfg.steps_per_iteration):
-            returns, states, actions, timesteps, mask = batch_tensors(
-                data.windows(steps, cfg.batch_size, rng), norm, device, cfg.change_weight)
-            with autocast:
-                pred = model(returns, states, actions, timesteps)
-            loss = masked_mse(pred.float(), actions, mask)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
+            loss = train_step(model, opt, data.windows(steps, cfg.batch_size, rng), norm, device, cfg, autocast)
             sched.step()
-            losses.append((len(losses) + 1, iteration, loss.item(), float(sched.get_last_lr()[0])))
+            losses.append((len(losses) + 1, iteration, loss, float(sched.get_last_lr()[0])))
             bar.update(1)
-            bar.set_postfix(loss=f"{losses[-1][2]:.4f}")
+            bar.set_postfix(loss=f"{loss:.4f}")
         info["iterations_done"] = iteration + 1
         save_checkpoint(ck, model, opt, sched, info, rng, losses)
         write_losses(out, losses)
     bar.close()
+    plot_losses(out, losses)
+    return info
+
+
+def train_step(model: DecisionTransformer, opt: torch.optim.Optimizer, batch: dict, norm: Normaliser,
+               device: torch.device, cfg: TrainConfig, autocast) -> float:
+    """One optimiser step on a batch of windows; returns its loss."""
+    returns, states, actions, timesteps, mask = batch_tensors(batch, norm, device, cfg.change_weight)
+    with autocast:
+        pred = model(returns, states, actions, timesteps)
+    loss = masked_mse(pred.float(), actions, mask)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    return loss.item()
+
+
+def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainConfig, seed: int,
+              info_update: dict, progress: bool = True) -> dict:
+    """Continue training the model of run folder `out` for `steps` steps on `sample(rng)` batches, with a
+    fresh AdamW at a constant learning rate, then replace its checkpoint (its info updated with
+    `info_update`, its losses continued). Seeded by `seed` alone, so a rerun from the same checkpoint
+    ends with the same weights."""
+    ck = out / "checkpoint"
+    device = pick_device(cfg.device)
+    model, norm, info = load_model(out, device)
+    losses = read_losses(ck)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=learning_rate, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    autocast = autocast_for(device, cfg.precision)
+    iteration = max((i for _, i, _, _ in losses), default=-1) + 1
+    model.train()
+    for _ in tqdm(range(steps), unit="step", disable=not progress, desc="fine-tune"):
+        loss = train_step(model, opt, sample(rng), norm, device, cfg, autocast)
+        losses.append((len(losses) + 1, iteration, loss, learning_rate))
+    info = {**info, **info_update}
+    save_checkpoint(ck, model, opt, sched, info, rng, losses)
+    write_losses(out, losses)
     plot_losses(out, losses)
     return info
 

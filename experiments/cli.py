@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", type=Path, required=True, help="experiment YAML file")
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
+    tr.add_argument("--workers", type=int, default=None,
+                    help="SUMO worker processes for DAgger rollouts (default: all cores)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     imi = sub.add_parser("imitation", help="compare a trained model with AIM step by step on AIM's own runs")
     imi.add_argument("--model", required=True, help="trained model folder")
@@ -155,15 +157,19 @@ def cmd_generate(args: argparse.Namespace) -> None:
 def cmd_train(args: argparse.Namespace) -> None:
     from dataclasses import asdict
 
-    from dt.train import train
+    from experiments.dagger import train_with_dagger
 
     cfg = load_experiment(args.config)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
     out = prepare_out_dir(args.out if args.out is not None else Path("runs") / cfg.name)
     start = time.perf_counter()
-    info = train(cfg.model, cfg.train, data, out, {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                 progress=not args.no_progress)
-    print(f"model in {out / 'checkpoint'} after {info['iterations_done']} iterations; "
+    info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
+                             {"model": asdict(cfg.model), "train": asdict(cfg.train)},
+                             workers=args.workers or default_workers(), progress=not args.no_progress)
+    rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
+    print(f"model in {out / 'checkpoint'} after {info['iterations_done']} iterations{rounds}; "
           f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
 
 

@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from aim.manager import EXPERTS, AimConfig
+from experiments.dagger import DaggerConfig
 from dt.model import DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
@@ -129,6 +130,7 @@ class ExperimentConfig:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     model: DTConfig = field(default_factory=DTConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def __post_init__(self) -> None:

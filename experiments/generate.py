@@ -67,7 +67,7 @@ _ENVS: dict[tuple, IntersectionEnv] = {}
 
 def _env(cfg: ExperimentConfig) -> IntersectionEnv:
     key = (cfg.env, "priority")
-    if key not in _ENVS:
+    if key not in _ENVS or not _ENVS[key].session.is_current:
         _ENVS.clear()
         _ENVS[key] = IntersectionEnv(cfg.env, "priority")
         settle_heap()
@@ -159,6 +159,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     run["config"].pop("name")
     run["config"].pop("model")  # how a dataset will be learnt from is not part of it either
     run["config"].pop("train")
+    run["config"].pop("dagger")
     run["config"].pop("evaluate")
     try:
         _lock(run, out)

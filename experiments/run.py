@@ -101,11 +101,14 @@ class Runner:
 
     def model_key(self, share: float) -> str:
         c = self.cfg
-        return config_hash({"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share})
+        key = {"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share}
+        if c.dagger.rounds:  # offline-only runs keep the keys they had before DAgger existed
+            key["dagger"] = c.dagger
+        return config_hash(key)
 
     def train_model(self, share: float, dataset: Path) -> Path:
         from dt.dataset import Dataset
-        from dt.train import train
+        from experiments.dagger import train_with_dagger
 
         stage, folder = self.model_stage(share)
         key = self.model_key(share)
@@ -117,9 +120,10 @@ class Runner:
         folder.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         c = self.cfg
-        train(c.model, c.train, dataset, folder, {"model": dataclasses.asdict(c.model),
-                                                   "train": dataclasses.asdict(c.train)},
-              progress=self.progress, collision_episodes=collision_episodes)
+        train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
+                          {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
+                          workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
+                          say=self.say)
         self._record(stage, key)
         self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")

@@ -74,7 +74,7 @@ simulation per process, so making another replaces it."""
 
 def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
     key = ("single", job.env, junction_type, job.net_path)
-    if key not in _ENVS:
+    if key not in _ENVS or not _ENVS[key].session.is_current:
         _ENVS.clear()
         _ENVS[key] = IntersectionEnv(job.env, junction_type, None if job.net_path is None else Path(job.net_path))
         settle_heap()
@@ -83,7 +83,7 @@ def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
 
 def _tiled_for(job: SimulateJob) -> TiledEnvs:
     key = ("tiled", job.env, job.batch)
-    if key not in _ENVS:
+    if key not in _ENVS or not _ENVS[key].session.is_current:
         _ENVS.clear()
         _ENVS[key] = TiledEnvs(job.env, job.batch)
         settle_heap()

@@ -76,6 +76,12 @@ def _preflight(cmd: list[str]) -> None:
         raise SumoStartError(f"SUMO could not start on {cmd[2]}: {detail}")
 
 
+_HOLDER: list[SumoSession] = []
+"""The session whose net this process's libsumo simulation runs (libsumo holds one per process): a
+cache of environments asks `SumoSession.is_current` before reusing one, since another part of the
+program may have loaded another net since."""
+
+
 def _start(cmd: list[str]) -> None:
     """Start libsumo, or load the new net into the process's running simulation."""
     _preflight(cmd)
@@ -100,8 +106,14 @@ class SumoSession:
         self.vtype = vtype
         self._command = sumo_command(self.net_path, dt_s, check_collisions)
         _start(self._command)
+        _HOLDER[:] = [self]
         self._define_vehicle_type()
         self._routes: dict[str, tuple[str, ...]] = {}
+
+    @property
+    def is_current(self) -> bool:
+        """Whether the process's simulation still runs this session's net."""
+        return bool(_HOLDER) and _HOLDER[0] is self
 
     def _define_vehicle_type(self) -> None:
         v, t = libsumo.vehicletype, self.vtype

@@ -51,6 +51,8 @@ def test_plans_on_a_shared_lane_must_keep_their_spacing():
 def test_bad_aim_values_are_refused():
     with pytest.raises(ConfigError, match="aim.tile_m"):
         AimConfig(tile_m=0)
+    with pytest.raises(ConfigError, match="aim.approach_decel_mps2"):
+        AimConfig(approach_decel_mps2=-1.0)
 
 
 @pytest.mark.sumo
@@ -89,3 +91,31 @@ def test_replanning_aim_acts_on_the_state_alone():
                 differs[kind.name] += int(not np.allclose(fresh.act(obs)[driving], record.actions_mps2[t][driving]))
     assert differs["aim-replan"] == 0
     assert differs["aim"] > 0
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("controller", ["aim", "aim-replan"])
+def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
+    # With approach_decel_mps2 half the limit, most braking is gentle (AIM's own brakes at the limit),
+    # and the manager still lets everyone through without a collision.
+    from aim.manager import EXPERTS
+    from sumo_bridge.env import IntersectionEnv
+    from sumo_bridge.episode import run_episode
+    from sumo_bridge.scenarios import make_scenario
+
+    env = IntersectionEnv(EnvConfig(), "priority")
+    hard_share = {}
+    for decel in (0.0, 0.75):
+        manager = EXPERTS[controller](AimConfig(approach_decel_mps2=decel))
+        braking = []
+        for index in range(20):
+            record = run_episode(env, manager, make_scenario("four_way", ScenarioConfig(), "test", 5, index))
+            assert not record.metrics["collision"] and not record.metrics["stuck"]
+            driving = np.array([o.status_codes for o in record.observations[:-1]]) == 1
+            accel = record.actions_mps2[driving]
+            braking.append(accel[accel < -0.1])
+        braking = np.concatenate(braking)
+        assert braking.size > 50
+        hard_share[decel] = float((braking < -1.0).mean())
+    assert hard_share[0.0] > 0.8
+    assert hard_share[0.75] < 0.5 * hard_share[0.0]

@@ -119,3 +119,26 @@ def test_the_replanning_expert_makes_its_own_data(tmp_path):
     assert len(lengths["aim"]) == len(lengths["aim-replan"]) == 10
     assert not np.array_equal(lengths["aim"], lengths["aim-replan"])
     assert lengths["aim-replan"].sum() < lengths["aim"].sum()
+
+
+@pytest.mark.sumo
+def test_a_cached_environment_is_made_again_once_another_net_is_loaded():
+    # libsumo runs one simulation per process: after something else loads another net (a tiled one
+    # here), generate's cached environment would add vehicles to routes that no longer exist.
+    from experiments.config import ExperimentConfig
+    from experiments.generate import _env
+    from experiments.registry import make_controller
+    from sumo_bridge.batch import TiledEnvs
+    from sumo_bridge.env import EnvConfig
+    from sumo_bridge.episode import run_episode
+    from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+
+    cfg = ExperimentConfig()
+    first = _env(cfg)
+    assert first.session.is_current and _env(cfg) is first
+    TiledEnvs(EnvConfig(), 2)
+    assert not first.session.is_current
+    again = _env(cfg)
+    assert again is not first and again.session.is_current
+    record = run_episode(again, make_controller("aim"), make_scenario("four_way", ScenarioConfig(), "test", 0, 0))
+    assert record.metrics["vehicles_left"] == 5
