@@ -185,10 +185,25 @@ def _rollout_shard(out: Path, path: Path, round_: int, cfg: DaggerConfig, env: E
     return data.episodes, write_shard(data, path)
 
 
+def mixed_windows(base: Dataset, rollouts: Dataset, steps: int, batch: int, rollout_share: float):
+    """A sampler of `batch` windows of `steps` steps, `rollout_share` of them (at least one) from the
+    rollouts and the rest from the offline data."""
+    n_rollout = max(1, int(round(rollout_share * batch)))
+
+    def sample(rng: np.random.Generator) -> dict[str, np.ndarray]:
+        part = rollouts.windows(steps, n_rollout, rng)
+        if n_rollout == batch:
+            return part
+        rest = base.windows(steps, batch - n_rollout, rng)
+        return {k: np.concatenate([rest[k], part[k]]) for k in part}
+
+    return sample
+
+
 def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: DaggerConfig, env: EnvConfig,
                       scenario: ScenarioConfig, aim: AimConfig, data_dir: Path, out: Path, resolved_config: dict,
                       workers: int = 1, progress: bool = True, collision_episodes: int | None = None,
-                      say=print) -> dict:
+                      say=lambda text: print(text, flush=True)) -> dict:
     """Offline training (resumed if begun), then the DAgger rounds not yet done; returns the model info."""
     info = train(model_cfg, train_cfg, data_dir, out, resolved_config, progress, collision_episodes)
     if dagger.rounds == 0:
@@ -204,8 +219,6 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     shards = list(info.get("dagger_shards", []))
     rates = list(info.get("dagger_rollout_collision_rate", []))
     steps = train_cfg.sequence_steps or 2 * model_cfg.context_k
-    n_rollout = max(1, int(round(dagger.rollout_share * train_cfg.batch_size)))
-    n_base = train_cfg.batch_size - n_rollout
     for r in range(done, dagger.rounds):
         name = f"shard-rollout-{r:05d}"
         episodes, digest = _rollout_shard(out, folder / name, r, dagger, env, scenario, aim, workers)
@@ -213,15 +226,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
         say(f"dagger round {r + 1}/{dagger.rounds}: {len(episodes)} rollouts, collision rate {rates[-1]:.3f}")
         shards = shards[:r] + [{"name": name, "source": "rollout", "episodes": len(episodes), "checksum": digest}]
         write_json_atomic({"format_version": FORMAT_VERSION, "shards": shards}, folder / "manifest.json")
-        rollouts = Dataset(folder)
-
-        def sample(rng: np.random.Generator) -> dict:
-            a = rollouts.windows(steps, n_rollout, rng)
-            if n_base == 0:
-                return a
-            b = base.windows(steps, n_base, rng)
-            return {k: np.concatenate([b[k], a[k]]) for k in a}
-
+        sample = mixed_windows(base, Dataset(folder), steps, train_cfg.batch_size, dagger.rollout_share)
         info = fine_tune(out, sample, dagger.steps, dagger.learning_rate, train_cfg, seed=train_cfg.seed * 1000 + r + 1,
                          info_update={"dagger_rounds_done": r + 1, "dagger_setting": setting, "dagger_shards": shards,
                                       "dagger_rollout_collision_rate": rates},

@@ -19,6 +19,7 @@ pytestmark = pytest.mark.sumo
 EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
 TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
+        "dagger": {"episodes": 3, "steps": 2, "batch": 3},
         "evaluate": {"scenarios": 3, "batch": 3}}
 
 
