@@ -185,6 +185,17 @@ def _rollout_shard(out: Path, path: Path, round_: int, cfg: DaggerConfig, env: E
     return data.episodes, write_shard(data, path)
 
 
+def prepare_rollouts(folder: Path, setting: dict) -> Path:
+    """The rollouts folder, its settings recorded; rollouts left there with other settings (a run
+    stopped before its first round ended, then changed) are removed, to be made again."""
+    lock = folder / "setting.json"
+    if lock.is_file() and json.loads(lock.read_text()) != json.loads(json.dumps(setting)):
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(json.loads(json.dumps(setting)), lock)
+    return folder
+
+
 def mixed_windows(base: Dataset, rollouts: Dataset, steps: int, batch: int, rollout_share: float):
     """A sampler of `batch` windows of `steps` steps, `rollout_share` of them (at least one) from the
     rollouts and the rest from the offline data."""
@@ -214,8 +225,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
         raise ConfigError(f"{out} holds DAgger rounds made with other dagger, env, scenario or aim settings; "
                           f"choose another --out or remove it")
     base = Dataset(data_dir, verify=False, collision_episodes=collision_episodes)
-    folder = out / "rollouts"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = prepare_rollouts(out / "rollouts", setting)
     shards = list(info.get("dagger_shards", []))
     rates = list(info.get("dagger_rollout_collision_rate", []))
     steps = train_cfg.sequence_steps or 2 * model_cfg.context_k

@@ -65,6 +65,16 @@ def test_dagger_settings_are_checked(tmp_path):
         load_experiment(bad)
 
 
+def test_rollouts_made_with_other_settings_are_not_reused(tmp_path):
+    from experiments.dagger import prepare_rollouts
+
+    folder = prepare_rollouts(tmp_path / "rollouts", {"dagger": {"episodes": 4}})
+    (folder / "shard-rollout-00000").mkdir()
+    assert (prepare_rollouts(folder, {"dagger": {"episodes": 4}}) / "shard-rollout-00000").is_dir()
+    assert not (prepare_rollouts(folder, {"dagger": {"episodes": 5}}) / "shard-rollout-00000").exists()
+    assert json.loads((folder / "setting.json").read_text()) == {"dagger": {"episodes": 5}}
+
+
 @pytest.mark.sumo
 def test_labels_are_the_experts_commands_in_the_states_the_model_met(tmp_path):
     # The tiny untrained model drives; at every step the label is what a fresh aim-replan commands
