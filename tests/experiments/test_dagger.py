@@ -13,22 +13,9 @@ from experiments.dagger import DaggerConfig
 from experiments.generate import generate
 from sumo_bridge.errors import ConfigError
 from tests.cli import intersect
+from tests.dt.test_rollout import CONFIG as TINY
 
-CONFIG = """
-dataset:
-  shard_episodes: 10
-train:
-  iterations: 1
-  steps_per_iteration: 20
-  batch_size: 8
-  warmup_steps: 5
-  torch_threads: 1
-model:
-  context_k: 6
-  n_layer: 1
-  n_head: 2
-  n_embd: 16
-dagger:
+CONFIG = TINY + """dagger:
   rounds: 2
   episodes: 4
   steps: 6
@@ -128,7 +115,7 @@ def test_dagger_rounds_through_the_cli_and_an_interrupted_run_ends_the_same(tmp_
     rollouts = Dataset(full / "rollouts")
     assert rollouts.n_episodes == 8
     assert {int(rollouts.episode(i)["meta"]["source"]) for i in range(8)} == {SOURCES["rollout"]}
-    assert len(open(full / "loss.csv").read().splitlines()) == 1 + 20 + 2 * 6
+    assert len(open(full / "loss.csv").read().splitlines()) == 1 + 30 + 2 * 6
 
     class Stop(Exception):
         pass
