@@ -28,6 +28,8 @@ class TrainConfig:
     """Optimisation; the paper trains 50 iterations x 10,000 steps."""
 
     iterations: int = 10
+    """A finished or interrupted run may be continued with a larger count (same weights as a run that
+    asked for it from the start)."""
     steps_per_iteration: int = 500
     batch_size: int = 64
     learning_rate: float = 1e-4
@@ -234,6 +236,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     rng = np.random.default_rng(cfg.seed)
     model = DecisionTransformer(model_cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    # linear warm-up, then constant: `_check_longer` relies on a schedule that does not know the total
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, cfg.warmup_steps)))
     out.mkdir(parents=True, exist_ok=True)
     ck = out / "checkpoint"
@@ -311,7 +314,8 @@ def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainCon
 
 def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, data: Dataset):
     info = json.loads((ck / "model.json").read_text())
-    if info["config"] != resolved_config:
+    _check_longer(out, info, resolved_config)
+    if _without_iterations(info["config"]) != _without_iterations(resolved_config):
         differ = sorted(k for k in set(info["config"]) | set(resolved_config)
                         if info["config"].get(k) != resolved_config.get(k))
         raise ConfigError(f"{out} holds a training run with a different config (differs in: {', '.join(differ)}); "
@@ -326,6 +330,30 @@ def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, 
     sched.load_state_dict(meta["scheduler"])
     rng.bit_generator.state = meta["numpy_rng"]
     return info["iterations_done"], read_losses(ck), Normaliser.from_json(info["normaliser"])
+
+
+def _without_iterations(config: dict) -> dict:
+    """The resolved config less `train.iterations`: a run may be continued with more of them."""
+    train = config.get("train")
+    if not isinstance(train, dict):
+        return config
+    return {**config, "train": {k: v for k, v in train.items() if k != "iterations"}}
+
+
+def _check_longer(out: Path, info: dict, resolved_config: dict) -> None:
+    """Raising `train.iterations` continues a run: after warm-up the learning rate is constant, so the
+    steps added are those a run with the larger count would have made. Fewer iterations than done, or
+    more on a model DAgger has fine-tuned since, cannot be had from this checkpoint."""
+    asked = (resolved_config.get("train") or {}).get("iterations")
+    held = (info["config"].get("train") or {}).get("iterations")
+    if asked is None or asked == held:
+        return
+    if asked < info["iterations_done"]:
+        raise ConfigError(f"{out} holds {info['iterations_done']} training iterations, more than the "
+                          f"{asked} asked for; choose another --out or remove it")
+    if info.get("dagger_rounds_done", 0):
+        raise ConfigError(f"{out} holds a model fine-tuned by DAgger rounds; its offline training cannot be "
+                          f"continued: choose another --out or remove it")
 
 
 def write_losses(out: Path, losses: list[tuple[int, int, float, float]]) -> None:

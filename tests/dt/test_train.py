@@ -89,6 +89,26 @@ def test_resuming_with_another_config_is_refused(setup, tmp_path):
     assert done.returncode == 2 and "different config" in done.stderr and "model" in done.stderr
 
 
+def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(setup, tmp_path):
+    cfg, data = setup
+    short, longer = tmp_path / "short.yaml", tmp_path / "longer.yaml"
+    short.write_text(TRAIN.replace("iterations: 3", "iterations: 2"))
+    longer.write_text(TRAIN.replace("iterations: 3", "iterations: 4"))
+    whole, grown = tmp_path / "whole", tmp_path / "grown"
+    for config, out in ((longer, whole), (short, grown), (cfg, grown), (longer, grown)):
+        done = intersect("train", "--config", str(config), "--dataset", str(data), "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+    a = load_file(whole / "checkpoint" / "model.safetensors")
+    b = load_file(grown / "checkpoint" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (whole / "loss.csv").read_text() == (grown / "loss.csv").read_text()
+    _, _, info = load_model(grown)
+    assert info["iterations_done"] == 4 and info["config"]["train"]["iterations"] == 4
+    fewer = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(grown), "--no-progress")
+    assert fewer.returncode == 2 and "holds 4 training iterations, more than the 3 asked for" in fewer.stderr
+    assert len(fewer.stderr.strip().splitlines()) == 1
+
+
 def test_a_missing_dataset_is_one_line(setup, tmp_path):
     cfg, _ = setup
     done = intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "none"), "--no-progress",

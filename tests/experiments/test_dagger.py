@@ -138,3 +138,8 @@ def test_dagger_rounds_through_the_cli_and_an_interrupted_run_ends_the_same(tmp_
     done = intersect("train", "--config", str(changed), "--dataset", str(tmp_path / "data"), "--out", str(part),
                      "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "other dagger" in done.stderr and done.stderr.count("\n") == 1
+    longer = tmp_path / "longer.yaml"
+    longer.write_text(CONFIG.replace("iterations: 1", "iterations: 2"))
+    done = intersect("train", "--config", str(longer), "--dataset", str(tmp_path / "data"), "--out", str(part),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode == 2 and "fine-tuned by DAgger" in done.stderr and done.stderr.count("\n") == 1
