@@ -11,6 +11,7 @@ training sequence it is the same rule, so a rollout that keeps the keys and valu
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -59,8 +60,20 @@ class DTConfig:
     vehicle_layers: int = 2
     vehicle_embd: int = 64
     vehicle_heads: int = 4
+    action_horizon: int = 1
+    """Steps of accelerations read from each state token: the model is trained to predict those of
+    steps t .. t+H-1 (an action chunk, every step of it in the loss). 1 is the paper's: the next
+    action only."""
+    ensemble_age_weight: float = 0.3
+    """With action_horizon > 1 a rollout commands, at step t, a weighted mean of what each of the last
+    H chunks predicted for step t; the prediction made `age` steps earlier weighs
+    exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step)."""
 
     def __post_init__(self) -> None:
+        if self.action_horizon < 1:
+            raise ConfigError(f"model.action_horizon must be >= 1, got {self.action_horizon}")
+        if not math.isfinite(self.ensemble_age_weight):
+            raise ConfigError(f"model.ensemble_age_weight must be a number, got {self.ensemble_age_weight}")
         if self.state_encoder not in ("flat", "vehicles"):
             raise ConfigError(f"model.state_encoder must be flat or vehicles, got '{self.state_encoder}'")
         for name in ("vehicle_layers", "vehicle_embd", "vehicle_heads"):
@@ -175,10 +188,10 @@ class DecisionTransformer(nn.Module):
                                                 for _ in range(cfg.vehicle_layers))
             self.ln_vehicle = nn.LayerNorm(dv)
             self.embed_state = nn.Linear(dv, d)
-            self.predict_action = nn.Sequential(nn.Linear(d + dv, d), nn.GELU(), nn.Linear(d, 1))
+            self.predict_action = nn.Sequential(nn.Linear(d + dv, d), nn.GELU(), nn.Linear(d, cfg.action_horizon))
         else:
             self.embed_state = nn.Linear(cfg.state_dim, d)
-            self.predict_action = nn.Linear(d, cfg.n_slots)
+            self.predict_action = nn.Linear(d, cfg.action_horizon * cfg.n_slots)
         self.apply(self._init_weights)
 
     @staticmethod
@@ -204,21 +217,23 @@ class DecisionTransformer(nn.Module):
         v = self.ln_vehicle(v).reshape(*lead, n, -1)
         return self.embed_state(v.mean(dim=-2)), v
 
-    def _head(self, x: torch.Tensor, vehicles: torch.Tensor | None) -> torch.Tensor:
-        """Accelerations (..., n_slots) from state token outputs (..., C) and slot encodings."""
+    def _head(self, x: torch.Tensor, vehicles: torch.Tensor | None, chunk: bool) -> torch.Tensor:
+        """Accelerations from state token outputs (..., C) and slot encodings: the chunk
+        (..., action_horizon, n_slots), or its first step (..., n_slots)."""
         h = self.ln_f(x)
         if vehicles is None:
-            out = self.predict_action(h)
+            out = self.predict_action(h).unflatten(-1, (self.cfg.action_horizon, self.cfg.n_slots))
         else:
             h = h.unsqueeze(-2).expand(*vehicles.shape[:-1], h.shape[-1])
-            out = self.predict_action(torch.cat([h, vehicles], dim=-1)).squeeze(-1)
-        return torch.tanh(out) * self.cfg.accel_limit_mps2
+            out = self.predict_action(torch.cat([h, vehicles], dim=-1)).transpose(-1, -2)
+        return torch.tanh(out if chunk else out[..., 0, :]) * self.cfg.accel_limit_mps2
 
     def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
-                timesteps: torch.Tensor) -> torch.Tensor:
+                timesteps: torch.Tensor, chunk: bool = False) -> torch.Tensor:
         """returns (B, L, 1), states (B, L, state_dim), actions (B, L, n_slots), timesteps (B, L) ->
         predicted actions (B, L, n_slots): entry t is read from the token of state t, so it sees
-        returns and states of steps t-K+1 .. t and actions of steps t-K+1 .. t-1."""
+        returns and states of steps t-K+1 .. t and actions of steps t-K+1 .. t-1. With `chunk`, every
+        entry is the predicted chunk of steps t .. t+H-1: (B, L, action_horizon, n_slots)."""
         b, n = states.shape[:2]
         if not self.cfg.past_actions:
             actions = torch.zeros_like(actions)
@@ -230,12 +245,13 @@ class DecisionTransformer(nn.Module):
         mask = window_mask(n, self.cfg.context_k, x.device)
         for block in self.blocks:
             x = block(x, mask)
-        return self._head(x.reshape(b, n, 3, -1)[:, :, 1], vehicles)
+        return self._head(x.reshape(b, n, 3, -1)[:, :, 1], vehicles, chunk)
 
     def step(self, cache: KVCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
-             prev_actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+             prev_actions: torch.Tensor, t: torch.Tensor, chunk: bool = False) -> torch.Tensor:
         """One rollout step for the episodes in cache rows `rows`: feed the previous action (a_{t-1},
-        ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots).
+        ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots),
+        or with `chunk` the predicted chunk (b, action_horizon, n_slots).
         returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
         if not self.cfg.past_actions:
             prev_actions = torch.zeros_like(prev_actions)
@@ -256,7 +272,7 @@ class DecisionTransformer(nn.Module):
         every_row = rows.numel() == cache.rows and bool((rows == torch.arange(cache.rows)).all())
         for block, keys, values in zip(self.blocks, cache.keys, cache.values):
             x = block.step(x, mask, keys, values, rows, pos, every_row)
-        return self._head(x[:, 2], vehicles)
+        return self._head(x[:, 2], vehicles, chunk)
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -36,14 +36,25 @@ class BatchedDT:
 
     Each episode slot keeps the keys and values of its last K steps (a `KVCache`), so a step feeds only
     its three new tokens (the previous action, the return-to-go, the state) through the model; with the
-    model's sliding-window attention that is exactly the model run on the whole episode so far.
+    model's sliding-window attention that is exactly the model run on the whole episode so far. A model
+    with action chunks (action_horizon > 1) commands the weighted mean of what its last H chunks
+    predicted for the step (temporal ensembling; `ensemble_age_weight` overrides the model's weights).
     """
 
-    def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
+    def __init__(self, model_path: str | Path, target_return: float | None = None,
+                 ensemble_age_weight: float | None = None) -> None:
         self.model, self.norm, self.info = _model(model_path)
         self.target_return = self.norm.target_return if target_return is None else float(target_return)
         self.cache: KVCache | None = None
         self.slots: dict[int, dict] = {}
+        cfg = self.model.cfg
+        g = cfg.ensemble_age_weight if ensemble_age_weight is None else float(ensemble_age_weight)
+        age = g * torch.arange(cfg.action_horizon, dtype=torch.float64)
+        self.chunk_weights = torch.exp(age - age.max()).float()
+        """Weight of chunk step j: the prediction for step t + j made at step t (`j` steps old then)."""
+        self.planned = torch.zeros(0, cfg.action_horizon, cfg.n_slots)
+        self.planned_weight = torch.zeros(0, cfg.action_horizon, cfg.n_slots)
+        """Per cache row, the weighted sums of the predictions for steps t .. t+H-1 and their weights."""
 
     def reset_slot(self, slot: int, context: EpisodeContext) -> None:
         cfg = self.model.cfg
@@ -53,11 +64,16 @@ class BatchedDT:
         if self.cache is None or slot >= self.cache.rows:
             self._grow(slot + 1)
         self.cache.clear(slot)
-        self.slots[slot] = {"t": 0, "rtg": self.target_return, "action": torch.zeros(cfg.n_slots),
+        self.planned[slot], self.planned_weight[slot] = 0.0, 0.0
+        self.slots[slot] = {"t": 0, "row": slot, "rtg": self.target_return, "action": torch.zeros(cfg.n_slots),
                             "vehicles": list(range(n)) if n <= cfg.n_slots else [-1] * cfg.n_slots}
 
     def _grow(self, slots: int) -> None:
-        old, self.cache = self.cache, KVCache(self.model.cfg, max(slots, 1))
+        rows = max(slots, 1)
+        grown = torch.zeros(rows, *self.planned.shape[1:]), torch.zeros(rows, *self.planned.shape[1:])
+        grown[0][:len(self.planned)], grown[1][:len(self.planned)] = self.planned, self.planned_weight
+        self.planned, self.planned_weight = grown
+        old, self.cache = self.cache, KVCache(self.model.cfg, rows)
         if old is not None:
             n = old.rows
             self.cache.index[:n] = old.index
@@ -79,13 +95,23 @@ class BatchedDT:
         route_pos = np.zeros((b, n_slots))
         for row, (o, h) in enumerate(zip(observations, hist)):
             if len(o.status_codes) > n_slots:
+                before = list(h["vehicles"])
                 _assign_slots(h["vehicles"], o.status_codes)
+                for k in np.flatnonzero(np.array(before) != np.array(h["vehicles"])):
+                    # what the chunks planned for the slot's last vehicle is not the new one's
+                    self.planned[h["row"], :, k], self.planned_weight[h["row"], :, k] = 0.0, 0.0
             which = np.array(h["vehicles"])
             used = np.flatnonzero(which >= 0)
             idx = which[used]
             states[row, used], status[row, used], route_pos[row, used] = o.state[idx], o.status[idx], o.route_pos_m[idx]
         feats = state_features(torch.from_numpy(states), torch.from_numpy(status), torch.from_numpy(route_pos))
         return self.norm.states(feats).float()
+
+    def _ensemble(self, rows: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
+        planned, weight, action = _ensemble_rows(self.planned[rows], self.planned_weight[rows], chunk,
+                                                 self.chunk_weights)
+        self.planned[rows], self.planned_weight[rows] = planned, weight
+        return action
 
     @torch.inference_mode()
     def act_batch(self, slots: list[int], observations: list[Observation]) -> list[np.ndarray]:
@@ -98,7 +124,11 @@ class BatchedDT:
         returns = torch.tensor([[h["rtg"] / norm.return_scale] for h in hist], dtype=torch.float32)
         prev = torch.stack([h["action"] for h in hist])
         t = torch.tensor([h["t"] for h in hist], dtype=torch.long)
-        pred = self.model.step(self.cache, torch.tensor(slots, dtype=torch.long), returns, states, prev, t)
+        rows = torch.tensor(slots, dtype=torch.long)
+        if self.model.cfg.action_horizon == 1:
+            pred = self.model.step(self.cache, rows, returns, states, prev, t)
+        else:
+            pred = self._ensemble(rows, self.model.step(self.cache, rows, returns, states, prev, t, chunk=True))
         out = []
         pred_np = pred.numpy().astype(float)
         for row, (h, obs) in enumerate(zip(hist, observations)):
@@ -113,6 +143,16 @@ class BatchedDT:
                     accel[i] = pred_np[row, k]
             out.append(accel)
         return out
+
+
+def _ensemble_rows(planned: torch.Tensor, weight: torch.Tensor, chunk: torch.Tensor,
+                   chunk_weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of temporal ensembling: drop the step commanded last, add the new chunks (b, H, n_slots)
+    with their weights, and command the weighted mean for the current step."""
+    w = chunk_weights[:, None]
+    planned = torch.cat([planned[:, 1:], torch.zeros_like(planned[:, :1])], dim=1) + chunk * w
+    weight = torch.cat([weight[:, 1:], torch.zeros_like(weight[:, :1])], dim=1) + w
+    return planned, weight, planned[:, 0] / weight[:, 0]
 
 
 def _assign_slots(vehicles: list[int], status: tuple) -> None:

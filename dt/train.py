@@ -146,6 +146,17 @@ def batch_tensors(batch: dict, norm: Normaliser, device: torch.device,
     return returns, states, actions, timesteps, mask.to(device)
 
 
+def window_steps(model_cfg: DTConfig, cfg: TrainConfig) -> int:
+    """Steps per training window: the sequence fed to the model and the action_horizon - 1 steps after
+    it whose actions end its last chunks."""
+    return (cfg.sequence_steps or 2 * model_cfg.context_k) + model_cfg.action_horizon - 1
+
+
+def chunks(x: torch.Tensor, h: int) -> torch.Tensor:
+    """(B, n + h - 1, S) per-step values -> (B, n, h, S): at step t those of steps t .. t+h-1."""
+    return x.unfold(1, h, 1).transpose(-1, -2)
+
+
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error weighted by `mask`: 0 for padding and for slots not driving (the simulation
     ignores their actions, so the model is not asked for them)."""
@@ -251,7 +262,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     info = {"model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
             "dataset": str(data_dir), "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
     autocast = autocast_for(device, cfg.precision)
-    steps = cfg.sequence_steps or 2 * model_cfg.context_k
+    steps = window_steps(model_cfg, cfg)
     total = cfg.iterations * cfg.steps_per_iteration
     bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step", disable=not progress,
                desc="train")
@@ -275,9 +286,16 @@ def train_step(model: DecisionTransformer, opt: torch.optim.Optimizer, batch: di
                device: torch.device, cfg: TrainConfig, autocast) -> float:
     """One optimiser step on a batch of windows; returns its loss."""
     returns, states, actions, timesteps, mask = batch_tensors(batch, norm, device, cfg.change_weight)
-    with autocast:
-        pred = model(returns, states, actions, timesteps)
-    loss = masked_mse(pred.float(), actions, mask)
+    h = model.cfg.action_horizon
+    if h == 1:
+        with autocast:
+            pred = model(returns, states, actions, timesteps)
+        loss = masked_mse(pred.float(), actions, mask)
+    else:  # the last h-1 steps of the windows are only targets of the chunks before them
+        n = actions.shape[1] - h + 1
+        with autocast:
+            pred = model(returns[:, :n], states[:, :n], actions[:, :n], timesteps[:, :n], chunk=True)
+        loss = masked_mse(pred.float(), chunks(actions, h), chunks(mask, h))
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
     sim.add_argument("--target-return", type=float, default=None,
                      help="initial return-to-go for --controller dt (default: mean training return)")
+    sim.add_argument("--ensemble-age-weight", type=float, default=None,
+                     help="for a --controller dt model with action chunks: weight exp(W * age) of each chunk's "
+                          "prediction for the step (default: the model's model.ensemble_age_weight)")
     _common(sim)
     base = sub.add_parser("baselines", help="every baseline on both networks: episodes.csv, summary.csv")
     _common(base)
@@ -97,7 +100,8 @@ def _job(args: argparse.Namespace, network: str, controller: str, trajectories: 
     scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
     return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
                        env=env, scenario=scen, trajectories=trajectories, net_path=net_file, model_path=model,
-                       batch=getattr(args, "batch", 100), target_return=getattr(args, "target_return", None))
+                       batch=getattr(args, "batch", 100), target_return=getattr(args, "target_return", None),
+                       ensemble_age_weight=getattr(args, "ensemble_age_weight", None))
 
 
 def _validate(args: argparse.Namespace) -> None:

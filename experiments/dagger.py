@@ -27,7 +27,7 @@ from aim.manager import AimConfig, AimReplanController
 from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, Dataset, DatasetError, ShardData, verify_shard,
                         write_json_atomic, write_shard)
 from dt.model import DTConfig
-from dt.train import TrainConfig, fine_tune, train
+from dt.train import TrainConfig, fine_tune, train, window_steps
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord, stacked_states
 from sumo_bridge.errors import ConfigError
@@ -228,7 +228,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     folder = prepare_rollouts(out / "rollouts", setting)
     shards = list(info.get("dagger_shards", []))
     rates = list(info.get("dagger_rollout_collision_rate", []))
-    steps = train_cfg.sequence_steps or 2 * model_cfg.context_k
+    steps = window_steps(model_cfg, train_cfg)
     for r in range(done, dagger.rounds):
         name = f"shard-rollout-{r:05d}"
         episodes, digest = _rollout_shard(out, folder / name, r, dagger, env, scenario, aim, workers)

@@ -1,5 +1,7 @@
 # The CPU default: a Decision Transformer small enough to train on 2 cores in about 20 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
+# Measured (300 test scenarios, README): collision rate 0.150 (train seed 0) and 0.220 (seed 1) with
+# the action chunks below, 0.257 and 0.327 without them.
 env:
   network: four_way
 scenario:
@@ -16,6 +18,8 @@ model:
   n_embd: 128
   dropout: 0.1
   past_actions: false     # see DTConfig.past_actions: with them the model copies and never starts to brake
+  action_horizon: 20      # predict 2 s of accelerations; rollouts command the age-weighted mean (README)
+  ensemble_age_weight: 0.3
 train:
   iterations: 10
   steps_per_iteration: 500

@@ -1,4 +1,5 @@
-# The CPU default's model and offline budget (dt_cpu.yaml) on data from an expert a model can recover
+# The CPU default's model (without its action chunks, which came later) and offline budget
+# (dt_cpu.yaml) on data from an expert a model can recover
 # with, then DAgger rounds (experiments/dagger.py; not in the paper). Over the CPU default's budget:
 # offline 20 min, the rounds 27 min on 2 cores.
 # Expert: aim-replan (AIM rebuilt from the state every step) whose vehicles without a reservation plan
@@ -7,7 +8,7 @@
 # Then 4 rounds: the model drives 1,000 new scenarios, the expert labels every state it met, and the
 # model trains 600 more steps on batches half from those rollouts, half from the offline data.
 # Measured (300 test scenarios): collision rate 0.327 after the offline part, 0.253 after the rounds;
-# dt_cpu.yaml's offline model: 0.257. See the README.
+# dt_cpu.yaml's offline model then (no chunks): 0.257. See the README.
 env:
   network: four_way
 scenario:

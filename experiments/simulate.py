@@ -6,6 +6,7 @@ scenario order, so the tables do not depend on the number of workers.
 """
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -52,6 +53,8 @@ class SimulateJob:
     """Episodes the 'dt' controller plays at once, one forward pass for all (a tiled net in one SUMO)."""
     target_return: float | None = None
     """Initial return-to-go of the 'dt' controller (default: the mean return of its training episodes)."""
+    ensemble_age_weight: float | None = None
+    """The 'dt' controller's weighting of its action chunks' predictions (default: the model's)."""
     torch_threads: int = 1
     """CPU threads for the 'dt' controller's forward passes in each process. One: the default of one
     worker per core then leaves none idle and none oversubscribed (that ran 2x slower here), and a
@@ -63,6 +66,8 @@ class SimulateJob:
             raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.ensemble_age_weight is not None and not math.isfinite(self.ensemble_age_weight):
+            raise ConfigError(f"ensemble_age_weight must be a number, got {self.ensemble_age_weight}")
         if self.batch < 1 or self.torch_threads < 1:
             raise ConfigError(f"batch and torch_threads must be >= 1, got {self.batch}, {self.torch_threads}")
 
@@ -117,7 +122,8 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
         from dt.policy import BatchedDT
 
         torch.set_num_threads(job.torch_threads)
-        records = run_batched(_tiled_for(job), BatchedDT(job.model_path, job.target_return), scenarios)
+        policy = BatchedDT(job.model_path, job.target_return, job.ensemble_age_weight)
+        records = run_batched(_tiled_for(job), policy, scenarios)
     else:
         key = f"{job.controller}:{job.model_path}"
         if key not in _CONTROLLERS:

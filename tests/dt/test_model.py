@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dt.model import DecisionTransformer, DTConfig, KVCache, state_features, window_mask
-from dt.train import masked_mse
+from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 
 CFG = DTConfig(context_k=8, n_layer=2, n_head=2, n_embd=32, dropout=0.0, max_ep_len=100)
@@ -113,6 +113,32 @@ def test_tokens_are_interleaved_per_step_not_grouped_by_kind(model):
     ret = [x.clone() for x in base]
     ret[0][:, -1] += 5.0
     assert torch.allclose(model(*base)[:, 0], model(*ret)[:, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("encoder", sorted(ENCODERS))
+def test_an_action_chunk_starts_with_the_action_and_the_cached_step_reproduces_it(encoder):
+    torch.manual_seed(0)
+    m = DecisionTransformer(replace(ENCODERS[encoder], action_horizon=4)).eval()
+    r, s, a, _ = inputs(b=3, k=12)
+    t = torch.arange(12).repeat(3, 1)
+    chunk = m(r, s, a, t, chunk=True)
+    assert chunk.shape == (3, 12, 4, 5) and chunk.abs().max() <= 1.5
+    assert torch.equal(chunk[:, :, 0], m(r, s, a, t))
+    assert not torch.allclose(chunk[:, :, 0], chunk[:, :, 1], atol=1e-4)
+    cache, rows = KVCache(m.cfg, slots=3), torch.arange(3)
+    with torch.no_grad():
+        steps = [m.step(cache, rows, r[:, i], s[:, i], a[:, i - 1] if i else torch.zeros(3, 5), t[:, i], chunk=True)
+                 for i in range(12)]
+    assert torch.allclose(torch.stack(steps, dim=1), chunk, atol=1e-5)
+    with pytest.raises(ConfigError, match="action_horizon"):
+        DTConfig(action_horizon=0)
+
+
+def test_chunk_targets_are_the_actions_of_the_steps_ahead():
+    x = torch.arange(2 * 7 * 5, dtype=torch.float32).view(2, 7, 5)
+    c = chunks(x, 3)
+    assert c.shape == (2, 5, 3, 5)
+    assert all(torch.equal(c[:, t, h], x[:, t + h]) for t in range(5) for h in range(3))
 
 
 def test_masked_loss_ignores_padding_and_slots_not_driving():

@@ -67,6 +67,62 @@ def test_dt_without_a_model_is_one_line(tmp_path):
     assert done.returncode == 2 and "no trained model" in done.stderr
 
 
+def test_a_chunk_model_commands_the_weighted_mean_of_what_its_chunks_predicted_for_the_step(tmp_path):
+    import numpy as np
+    import torch
+
+    from dt.policy import BatchedDT, DTController
+    from sumo_bridge.env import EnvConfig, IntersectionEnv
+    from sumo_bridge.episode import run_episode
+    from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+
+    cfg = tmp_path / "chunks.yaml"
+    cfg.write_text(CONFIG + "  action_horizon: 4\n  ensemble_age_weight: 0.5\n")
+    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
+    run = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
+                     "--no-progress").returncode == 0
+    env, scenario = IntersectionEnv(EnvConfig()), make_scenario("four_way", ScenarioConfig(), "test", 0, 1)
+
+    def drive_and_replay(weight):
+        """An episode driven by the model, and every chunk the whole model predicts on its observations."""
+        controller = DTController(run)
+        controller.batch = BatchedDT(run, None, weight)
+        record = run_episode(env, controller, scenario)
+        policy = controller.batch
+        obs = record.observations[:len(record.actions_mps2)]
+        states = torch.cat([policy._inputs([o], [None]) for o in obs])[None]
+        rtg = policy.target_return - np.concatenate(([0.0], np.cumsum([o.reward for o in obs[1:]])))
+        returns = torch.tensor(rtg, dtype=torch.float32)[None, :, None] / policy.norm.return_scale
+        with torch.no_grad():
+            chunks = policy.model(returns, states, torch.zeros(1, len(obs), 5), torch.arange(len(obs))[None],
+                                  chunk=True)[0].double().numpy()
+        return record, obs, chunks
+
+    for weight in (None, -60.0):  # the model's 0.5, and one under which only the newest chunk counts
+        record, obs, chunks = drive_and_replay(weight)
+        g = 0.5 if weight is None else weight
+        apart = 0.0  # how far the weighted mean is from the newest chunk's first step
+        for t in range(len(obs)):
+            ages = range(min(4, t + 1))
+            w = [np.exp(g * age) for age in ages]
+            expected = sum(wi * chunks[t - age, age] for wi, age in zip(w, ages)) / sum(w)
+            driving = obs[t].status == 1
+            # (cached steps against the whole sequence in float32: 1e-4 apart at most over 240 steps)
+            assert np.allclose(record.actions_mps2[t][driving], expected[driving], atol=5e-4), (weight, t)
+            apart = max(apart, float(np.abs(expected - chunks[t, 0])[driving].max(initial=0.0)))
+        assert apart > 0.01 if weight is None else apart < 1e-6
+    accels = []
+    for weight in ("0.5", "-60"):
+        out = tmp_path / f"sim{weight}"
+        done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "2", "--batch", "2",
+                         "--ensemble-age-weight", weight, "--trajectories", "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        accels.append(pd.read_csv(out / "trajectories.csv")["accel_mps2"].dropna().to_numpy())
+    assert len(accels[0]) != len(accels[1]) or not np.allclose(accels[0], accels[1])  # the option reaches the policy
+
+
+
 def test_continuous_flow_gives_each_driving_vehicle_a_slot_and_frees_it_on_leaving():
     from dt.policy import _assign_slots
     from sumo_bridge.errors import SimulationError

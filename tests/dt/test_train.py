@@ -109,6 +109,23 @@ def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(
     assert len(fewer.stderr.strip().splitlines()) == 1
 
 
+def test_a_model_with_action_chunks_trains_and_its_windows_reach_the_steps_ahead(setup, tmp_path):
+    from dt.train import TrainConfig, window_steps
+
+    cfg, data = setup
+    chunked = tmp_path / "chunked.yaml"
+    chunked.write_text(TRAIN.replace("n_embd: 16", "n_embd: 16\n  action_horizon: 5"))
+    out = tmp_path / "run"
+    done = intersect("train", "--config", str(chunked), "--dataset", str(data), "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    model, _, info = load_model(out)
+    assert info["model"]["action_horizon"] == 5 and model.predict_action.out_features == 5 * 5
+    assert len((out / "loss.csv").read_text().splitlines()) == 1 + 45
+    experiment = load_experiment(chunked)
+    assert window_steps(experiment.model, experiment.train) == 2 * 6 + 4
+    assert window_steps(experiment.model, TrainConfig(sequence_steps=9)) == 9 + 4
+
+
 def test_a_missing_dataset_is_one_line(setup, tmp_path):
     cfg, _ = setup
     done = intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "none"), "--no-progress",
