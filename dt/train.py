@@ -332,12 +332,12 @@ def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainCon
 
 def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, data: Dataset):
     info = json.loads((ck / "model.json").read_text())
-    _check_longer(out, info, resolved_config)
     if _without_iterations(info["config"]) != _without_iterations(resolved_config):
         differ = sorted(k for k in set(info["config"]) | set(resolved_config)
                         if info["config"].get(k) != resolved_config.get(k))
         raise ConfigError(f"{out} holds a training run with a different config (differs in: {', '.join(differ)}); "
                           f"choose another --out or remove it")
+    _check_longer(out, info, resolved_config)
     if info["dataset_checksums"] != [s["checksum"] for s in data.manifest["shards"]]:
         raise ConfigError(f"{out} was trained on a different dataset; choose another --out or remove it")
     model.load_state_dict(load_file(ck / "model.safetensors"))
