@@ -67,7 +67,9 @@ class DTConfig:
     ensemble_age_weight: float = 0.3
     """With action_horizon > 1 a rollout commands, at step t, a weighted mean of what each of the last
     H chunks predicted for step t; the prediction made `age` steps earlier weighs
-    exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step)."""
+    exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step).
+    Measured with dt_cpu.yaml and H = 20 (300 test scenarios, README): collision rate 0.150 at 0.3,
+    0.230 at 0, 0.327 with the newest chunk alone (the paper's head: 0.257)."""
 
     def __post_init__(self) -> None:
         if self.action_horizon < 1:
