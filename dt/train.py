@@ -287,15 +287,10 @@ def train_step(model: DecisionTransformer, opt: torch.optim.Optimizer, batch: di
     """One optimiser step on a batch of windows; returns its loss."""
     returns, states, actions, timesteps, mask = batch_tensors(batch, norm, device, cfg.change_weight)
     h = model.cfg.action_horizon
-    if h == 1:
-        with autocast:
-            pred = model(returns, states, actions, timesteps)
-        loss = masked_mse(pred.float(), actions, mask)
-    else:  # the last h-1 steps of the windows are only targets of the chunks before them
-        n = actions.shape[1] - h + 1
-        with autocast:
-            pred = model(returns[:, :n], states[:, :n], actions[:, :n], timesteps[:, :n], chunk=True)
-        loss = masked_mse(pred.float(), chunks(actions, h), chunks(mask, h))
+    n = actions.shape[1] - h + 1  # the last h-1 steps of a window are only targets of the chunks before them
+    with autocast:
+        pred = model(returns[:, :n], states[:, :n], actions[:, :n], timesteps[:, :n], chunk=True)
+    loss = masked_mse(pred.float(), chunks(actions, h), chunks(mask, h))
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

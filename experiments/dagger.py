@@ -188,11 +188,11 @@ def _rollout_shard(out: Path, path: Path, round_: int, cfg: DaggerConfig, env: E
 def prepare_rollouts(folder: Path, setting: dict) -> Path:
     """The rollouts folder, its settings recorded; rollouts left there with other settings (a run
     stopped before its first round ended, then changed) are removed, to be made again."""
-    lock = folder / "setting.json"
-    if lock.is_file() and json.loads(lock.read_text()) != json.loads(json.dumps(setting)):
+    lock, plain = folder / "setting.json", json.loads(json.dumps(setting))
+    if lock.is_file() and json.loads(lock.read_text()) != plain:
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(json.loads(json.dumps(setting)), lock)
+    write_json_atomic(plain, lock)
     return folder
 
 

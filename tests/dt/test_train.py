@@ -43,6 +43,14 @@ def setup(tmp_path_factory):
 
 
 
+def assert_same_run(a_dir, b_dir) -> None:
+    """Two run folders hold the same weights, bit for bit, and the same losses."""
+    a = load_file(a_dir / "checkpoint" / "model.safetensors")
+    b = load_file(b_dir / "checkpoint" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (a_dir / "loss.csv").read_text() == (b_dir / "loss.csv").read_text()
+
+
 def test_train_writes_a_loadable_checkpoint_and_a_loss_curve(setup, tmp_path):
     cfg, data = setup
     out = tmp_path / "run"
@@ -72,10 +80,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
     proc.wait()
     again = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut), "--no-progress")
     assert again.returncode == 0, again.stderr
-    a = load_file(whole / "checkpoint" / "model.safetensors")
-    b = load_file(cut / "checkpoint" / "model.safetensors")
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert (whole / "loss.csv").read_text() == (cut / "loss.csv").read_text()
+    assert_same_run(whole, cut)
 
 
 def test_resuming_with_another_config_is_refused(setup, tmp_path):
@@ -98,10 +103,7 @@ def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(
     for config, out in ((longer, whole), (short, grown), (cfg, grown), (longer, grown)):
         done = intersect("train", "--config", str(config), "--dataset", str(data), "--out", str(out), "--no-progress")
         assert done.returncode == 0, done.stderr
-    a = load_file(whole / "checkpoint" / "model.safetensors")
-    b = load_file(grown / "checkpoint" / "model.safetensors")
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert (whole / "loss.csv").read_text() == (grown / "loss.csv").read_text()
+    assert_same_run(whole, grown)
     _, _, info = load_model(grown)
     assert info["iterations_done"] == 4 and info["config"]["train"]["iterations"] == 4
     fewer = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(grown), "--no-progress")
