@@ -70,7 +70,8 @@ class DTConfig:
     exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step).
     Measured with dt_cpu.yaml and H = 20 (300 test scenarios, README), train seed 0: collision rate
     0.150 at 0.3, 0.230 at 0, 0.327 with the newest chunk alone (the paper's head: 0.257); the gain
-    over the newest chunk alone is smaller with other seeds (0.253 -> 0.220, 0.340 -> 0.323)."""
+    over the newest chunk alone is smaller with other seeds (0.253 -> 0.220, 0.340 -> 0.323). Each is
+    one run's last weights, whose rate varies as much from one checkpoint to the next (README)."""
 
     def __post_init__(self) -> None:
         if self.action_horizon < 1:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from dt.model import KVCache, state_features
-from dt.train import load_model
+from dt.train import load_model, model_folder
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
 
@@ -23,7 +23,7 @@ and a checkpoint replaced since (training goes on: DAgger) is read again."""
 
 def _model(model_path: str | Path) -> tuple:
     path = Path(model_path).resolve()
-    weights = (path / "checkpoint" if (path / "checkpoint").is_dir() else path) / "model.safetensors"
+    weights = model_folder(path) / "model.safetensors"
     key = (str(path), weights.stat().st_mtime_ns if weights.is_file() else -1)
     if key not in _MODELS:
         _MODELS.clear()

@@ -3,7 +3,9 @@
 A run folder holds `checkpoint/` (weights and optimiser state in safetensors, everything else in
 JSON: no pickle, so a checkpoint from someone else cannot run code), `loss.csv` and `loss.png`. A
 checkpoint is written at the end of every iteration; rerunning the same command resumes from it, and
-with the same seed ends with the same weights as a run that was never interrupted.
+with the same seed ends with the same weights as a run that was never interrupted. With
+`keep_iterations` every iteration's model is kept too (`iterations/NN/`), and a model chosen among
+them may be put in `selected/`: that is then the model of the run.
 """
 from __future__ import annotations
 
@@ -209,6 +211,18 @@ def save_checkpoint(folder: Path, model: DecisionTransformer, opt: torch.optim.O
     shutil.rmtree(old, ignore_errors=True)
 
 
+def copy_model(source: Path, dest: Path) -> None:
+    """Copy the model of a checkpoint folder (weights and model.json, not the optimiser) to `dest`,
+    replacing what is there; a copy interrupted half-way is never found at `dest`."""
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in ("model.json", "model.safetensors"):
+        shutil.copy(source / name, tmp / name)
+    shutil.rmtree(dest, ignore_errors=True)
+    os.replace(tmp, dest)
+
+
 def _jsonable(value):
     if isinstance(value, (np.integer,)):
         return int(value)
@@ -217,10 +231,21 @@ def _jsonable(value):
     raise TypeError(f"cannot store {type(value).__name__} in a checkpoint")
 
 
-def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[DecisionTransformer, Normaliser, dict]:
-    """A trained model (eval mode), its normaliser and its info, from a run or checkpoint folder."""
+def model_folder(path: Path | str) -> Path:
+    """The folder of a run's model: `selected/` when a model was chosen among its iterations, else
+    `checkpoint/` (the last iteration's); a path that is neither a run is taken as a model folder."""
     path = Path(path)
-    folder = path / "checkpoint" if (path / "checkpoint").is_dir() else path
+    for name in ("selected", "checkpoint"):
+        if (path / name / "model.json").is_file():
+            return path / name
+    return path / "checkpoint" if (path / "checkpoint").is_dir() else path
+
+
+def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[DecisionTransformer, Normaliser, dict]:
+    """A trained model (eval mode), its normaliser and its info, from a run (`model_folder`) or a
+    model folder."""
+    path = Path(path)
+    folder = model_folder(path)
     info_file = folder / "model.json"
     if not info_file.is_file():
         raise ConfigError(f"no trained model at {path} (model.json missing)")
@@ -235,9 +260,10 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[De
 
 # ---- the loop --------------------------------------------------------------------------------------------
 def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, resolved_config: dict,
-          progress: bool = True, collision_episodes: int | None = None) -> dict:
+          progress: bool = True, collision_episodes: int | None = None, keep_iterations: bool = False) -> dict:
     """Train (or resume training) into `out`; returns the final model info. `collision_episodes`
-    limits the collision episodes used (all when None)."""
+    limits the collision episodes used (all when None); `keep_iterations` keeps every iteration's
+    model in `out/iterations/NN/`."""
     data = Dataset(data_dir, collision_episodes=collision_episodes)
     resolved_config = {**resolved_config, "collision_episodes_used": collision_episodes}
     if cfg.torch_threads:
@@ -255,8 +281,12 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     start_iteration = 0
     if (ck / "model.json").is_file():
         start_iteration, losses, norm = _resume(ck, out, model, opt, sched, rng, resolved_config, data)
+        last = out / "iterations" / f"{start_iteration:02d}"
+        if keep_iterations and not (last / "model.json").is_file():  # stopped between checkpoint and copy
+            copy_model(ck, last)
         if start_iteration >= cfg.iterations:
             return json.loads((ck / "model.json").read_text())
+        shutil.rmtree(out / "selected", ignore_errors=True)  # chosen among fewer iterations than there will be
     else:
         norm = Normaliser.from_dataset(data, cfg.normalisation_episodes, cfg.return_scale)
     info = {"model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
@@ -276,6 +306,8 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
             bar.set_postfix(loss=f"{loss:.4f}")
         info["iterations_done"] = iteration + 1
         save_checkpoint(ck, model, opt, sched, info, rng, losses)
+        if keep_iterations:
+            copy_model(ck, out / "iterations" / f"{iteration + 1:02d}")
         write_losses(out, losses)
     bar.close()
     plot_losses(out, losses)
@@ -327,6 +359,7 @@ def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainCon
 
 def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, data: Dataset):
     info = json.loads((ck / "model.json").read_text())
+    info["config"] = _with_defaults(info["config"])
     if _without_iterations(info["config"]) != _without_iterations(resolved_config):
         differ = sorted(k for k in set(info["config"]) | set(resolved_config)
                         if info["config"].get(k) != resolved_config.get(k))
@@ -343,6 +376,16 @@ def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, 
     sched.load_state_dict(meta["scheduler"])
     rng.bit_generator.state = meta["numpy_rng"]
     return info["iterations_done"], read_losses(ck), Normaliser.from_json(info["normaliser"])
+
+
+def _with_defaults(config: dict) -> dict:
+    """A stored config with the model and train settings added since it was written at their defaults
+    (which leave training as it was), so that a run from before them can still be resumed."""
+    filled = dict(config)
+    for section, cls in (("model", DTConfig), ("train", TrainConfig)):
+        if isinstance(filled.get(section), dict):
+            filled[section] = {**asdict(cls()), **filled[section]}
+    return filled
 
 
 def _without_iterations(config: dict) -> dict:

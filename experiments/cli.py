@@ -28,11 +28,16 @@ class _Parser(argparse.ArgumentParser):
         raise ConfigError(message)
 
 
+CLI_STREAMS = ("test", "train", "validation")
+"""The scenario streams a user may evaluate on (the others are the dataset's collision candidates and
+DAgger's rollouts)."""
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicles", type=int, default=5, help="vehicles per scenario (1..12)")
     p.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
-    p.add_argument("--stream", default="test", help="scenario stream: 'test' (default) or 'train'")
+    p.add_argument("--stream", default="test", help="scenario stream: 'test' (default), 'train' or 'validation'")
     p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -75,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="experiment YAML whose env, scenario, aim and dataset.expert to use (default: AIM's)")
     imi.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
     imi.add_argument("--seed", type=int, default=0, help="scenario seed")
-    imi.add_argument("--stream", default="test", help="scenario stream: 'test' (default) or 'train'")
+    imi.add_argument("--stream", default="test", help="scenario stream: 'test' (default), 'train' or 'validation'")
     run = sub.add_parser("run", help="run an experiment file end to end: generate, train, evaluate, report")
     run.add_argument("config", type=Path, help="experiment YAML file, e.g. experiments/quick.yaml")
     run.add_argument("--out", type=Path, default=None, help="results folder (default: results/<experiment name>)")
@@ -105,8 +110,8 @@ def _job(args: argparse.Namespace, network: str, controller: str, trajectories: 
 
 
 def _validate(args: argparse.Namespace) -> None:
-    if args.stream not in ("test", "train"):
-        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: test, train)")
+    if args.stream not in CLI_STREAMS:
+        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: {', '.join(CLI_STREAMS)})")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     ScenarioConfig(n_vehicles=args.vehicles)
@@ -171,9 +176,13 @@ def cmd_train(args: argparse.Namespace) -> None:
     start = time.perf_counter()
     info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
                              {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                             workers=args.workers or default_workers(), progress=not args.no_progress)
+                             workers=args.workers or default_workers(), progress=not args.no_progress,
+                             selection=cfg.selection)
     rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
-    print(f"model in {out / 'checkpoint'} after {info['iterations_done']} iterations{rounds}; "
+    where = out / "checkpoint"
+    if "selected_iteration" in info:
+        where, rounds = out / "selected", f" (chosen: iteration {info['selected_iteration']})"
+    print(f"model in {where} after {info['iterations_done']} iterations{rounds}; "
           f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
 
 
@@ -182,8 +191,8 @@ def cmd_imitation(args: argparse.Namespace) -> None:
 
     from experiments.imitation import imitation
 
-    if args.stream not in ("test", "train"):
-        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: test, train)")
+    if args.stream not in CLI_STREAMS:
+        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: {', '.join(CLI_STREAMS)})")
     if args.scenarios < 1:
         raise ConfigError(f"--scenarios must be >= 1, got {args.scenarios}")
     torch.set_num_threads(1)

@@ -15,6 +15,7 @@ import yaml
 
 from aim.manager import EXPERTS, AimConfig
 from experiments.dagger import DaggerConfig
+from experiments.selection import SelectionConfig
 from dt.model import DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
@@ -131,6 +132,7 @@ class ExperimentConfig:
     model: DTConfig = field(default_factory=DTConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def __post_init__(self) -> None:

@@ -30,6 +30,7 @@ from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord, stacked_states
+from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import EpisodeContext, Observation
@@ -214,9 +215,18 @@ def mixed_windows(base: Dataset, rollouts: Dataset, steps: int, batch: int, roll
 def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: DaggerConfig, env: EnvConfig,
                       scenario: ScenarioConfig, aim: AimConfig, data_dir: Path, out: Path, resolved_config: dict,
                       workers: int = 1, progress: bool = True, collision_episodes: int | None = None,
-                      say=lambda text: print(text, flush=True)) -> dict:
-    """Offline training (resumed if begun), then the DAgger rounds not yet done; returns the model info."""
-    info = train(model_cfg, train_cfg, data_dir, out, resolved_config, progress, collision_episodes)
+                      say=lambda text: print(text, flush=True),
+                      selection: SelectionConfig = SelectionConfig()) -> dict:
+    """Offline training (resumed if begun), then either the choice of the model among its iterations
+    (`selection`) or the DAgger rounds not yet done; returns the model info."""
+    if selection.scenarios and dagger.rounds:
+        raise ConfigError("selection and dagger cannot be combined: DAgger fine-tunes the last iteration's model; "
+                          "set selection.scenarios or dagger.rounds to 0")
+    info = train(model_cfg, train_cfg, data_dir, out, resolved_config, progress, collision_episodes,
+                 keep_iterations=selection.scenarios > 0)
+    if selection.scenarios:
+        record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say)
+        return {**info, "selected_iteration": record["selected"]}
     if dagger.rounds == 0:
         return info
     setting = {"dagger": asdict(dagger), "env": asdict(env), "scenario": asdict(scenario), "aim": asdict(aim)}

@@ -21,13 +21,16 @@ model:
   action_horizon: 20      # predict 2 s of accelerations; rollouts command the age-weighted mean (README)
   ensemble_age_weight: 0.3
 train:
-  iterations: 10
-  steps_per_iteration: 500
+  iterations: 20          # 20 x 250 steps: the same 5,000 steps as 10 x 500, a kept model every 250
+  steps_per_iteration: 250
   batch_size: 32
   sequence_steps: 40      # 2 x context: every position trains with its own sliding window
   change_weight: 10.0     # stress the steps where AIM's acceleration changes (see TrainConfig)
   learning_rate: 0.0003
   warmup_steps: 500
+  seed: 0
+selection:
+  scenarios: 200          # every iteration's model drives 200 validation scenarios; the safest is the model
   seed: 0
 evaluate:
   collision_shares: [0.10]   # this dataset holds 10 % collision episodes: Table I has one row

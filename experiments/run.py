@@ -104,6 +104,8 @@ class Runner:
         key = {"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share}
         if c.dagger.rounds:  # offline-only runs keep the keys they had before DAgger existed
             key["dagger"] = c.dagger
+        if c.selection.scenarios:  # and those without selection the keys they had before it
+            key["selection"] = c.selection
         return config_hash(key)
 
     def train_model(self, share: float, dataset: Path) -> Path:
@@ -123,7 +125,7 @@ class Runner:
         train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
                           {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
                           workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
-                          say=self.say)
+                          say=self.say, selection=c.selection)
         self._record(stage, key)
         self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")

@@ -15,7 +15,8 @@ from networks import NETWORKS
 from sumo_bridge.errors import ConfigError
 
 MAX_VEHICLES = 12
-STREAM_TAGS: dict[str, int] = {"train": 0x7A41, "test": 0x7E57, "collision": 0xC011, "rollout": 0xDA66}
+STREAM_TAGS: dict[str, int] = {"train": 0x7A41, "test": 0x7E57, "collision": 0xC011, "rollout": 0xDA66,
+                             "validation": 0x7A1D}
 """Entropy word that keeps each stream's generators apart."""
 
 
@@ -85,8 +86,8 @@ def entry_combinations(network: str, n_vehicles: int) -> list[tuple[str, ...]]:
 
 def scenario_rng(stream: str, seed: int, index: int) -> np.random.Generator:
     """The generator of scenario `index` of `seed` in `stream`: 'train' (the expert data), 'collision'
-    (candidates for the collision data), 'rollout' (the model's own, labelled: DAgger) or 'test'
-    (evaluation)."""
+    (candidates for the collision data), 'rollout' (the model's own, labelled: DAgger), 'validation'
+    (choosing among a run's models) or 'test' (evaluation)."""
     if stream not in STREAM_TAGS:
         raise ConfigError(f"unknown scenario stream '{stream}' (known: {', '.join(STREAM_TAGS)})")
     if seed < 0 or index < 0:

@@ -111,6 +111,29 @@ def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(
     assert len(fewer.stderr.strip().splitlines()) == 1
 
 
+def test_a_run_from_before_a_setting_existed_resumes_when_the_setting_is_at_its_default(setup, tmp_path):
+    import json
+
+    cfg, data = setup
+    short = tmp_path / "short.yaml"
+    short.write_text(TRAIN.replace("iterations: 3", "iterations: 2"))
+    out = tmp_path / "run"
+    assert intersect("train", "--config", str(short), "--dataset", str(data), "--out", str(out),
+                     "--no-progress").returncode == 0
+    info_file = out / "checkpoint" / "model.json"
+    info = json.loads(info_file.read_text())
+    del info["config"]["train"]["change_weight"], info["config"]["model"]["action_horizon"]
+    info_file.write_text(json.dumps(info))
+    done = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(info_file.read_text())["iterations_done"] == 3
+    weighted = tmp_path / "weighted.yaml"
+    weighted.write_text(TRAIN.replace("iterations: 3", "iterations: 4").replace("torch_threads: 1",
+                                                                                "torch_threads: 1\n  change_weight: 2"))
+    done = intersect("train", "--config", str(weighted), "--dataset", str(data), "--out", str(out), "--no-progress")
+    assert done.returncode == 2 and "differs in: train" in done.stderr
+
+
 def test_a_model_with_action_chunks_trains_and_its_windows_reach_the_steps_ahead(setup, tmp_path):
     from dt.train import TrainConfig, window_steps
 

@@ -21,6 +21,7 @@ TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
         "evaluate": {"scenarios": 3, "batch": 3}}
+TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3}}
 
 
 def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
@@ -28,6 +29,9 @@ def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
     data = yaml.safe_load(source.read_text()) or {}
     for section, values in [*TINY.items(), *extra.items()]:
         data.setdefault(section, {}).update(values)
+    for section, values in TINY_IF_THERE.items():
+        if section in data:
+            data[section].update(values)
     path = folder / source.name
     path.write_text(yaml.safe_dump(data))
     return path
@@ -56,6 +60,7 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
     summary = (out / "summary.md").read_text()
     assert all(f"## Table {t}:" in summary for t in cfg.evaluate.tables)
     assert (out / "model" / "checkpoint" / "model.safetensors").is_file()
+    assert (out / "model" / "selected" / "model.json").is_file() == (cfg.selection.scenarios > 0)
     assert (out / "training_loss.png").is_file()
     if "I" in cfg.evaluate.tables:
         t1 = pd.read_csv(out / "table_I.csv")
@@ -149,6 +154,7 @@ def fcd_positions(path: Path) -> dict[tuple[str, str], tuple[float, float]]:
     ("evaluate:\n  baselines: [aim, fifo]\n", "unknown controller 'fifo'"),
     ("dataset:\n  collision_share: 0.05\n", "evaluate needs a collision share of 0.2"),
     ("model: [1, 2\n", "not valid YAML"),
+    ("selection:\n  scenario: 100\n", "selection.scenario: unknown key"),
 ])
 def test_a_malformed_experiment_is_one_line_and_writes_nothing(tmp_path, content, expected):
     path = tmp_path / "bad.yaml"

@@ -1,0 +1,120 @@
+"""Choosing a run's model among its iterations by closed-loop validation."""
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dt.train import load_model
+from experiments.config import load_experiment
+from experiments.generate import generate
+from experiments.selection import SelectionConfig, best_iteration
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+from tests.cli import intersect
+from tests.dt.test_rollout import CONFIG as TINY
+
+CONFIG = TINY.replace("iterations: 1", "iterations: 3").replace("steps_per_iteration: 30", "steps_per_iteration: 10") + """selection:
+  scenarios: 4
+  batch: 2
+"""
+
+
+def test_the_lowest_collision_rate_wins_then_the_shortest_episodes_then_the_earliest():
+    rows = [{"iteration": 1, "collision_rate": 0.5, "mean_length_s": 10.0},
+            {"iteration": 2, "collision_rate": 0.25, "mean_length_s": 20.0},
+            {"iteration": 3, "collision_rate": 0.25, "mean_length_s": 19.0},
+            {"iteration": 4, "collision_rate": 0.25, "mean_length_s": 19.0}]
+    assert best_iteration(rows)["iteration"] == 3
+    assert best_iteration(rows[:2])["iteration"] == 2
+    with pytest.raises(ConfigError, match="selection.scenarios"):
+        SelectionConfig(scenarios=-1)
+
+
+def test_validation_scenarios_are_neither_training_nor_test_scenarios():
+    cfg = ScenarioConfig()
+    validation = [make_scenario("four_way", cfg, "validation", 0, i).vehicles for i in range(20)]
+    for stream in ("train", "test"):
+        assert all(make_scenario("four_way", cfg, stream, 0, i).vehicles != v for i, v in enumerate(validation))
+
+
+@pytest.fixture(scope="module")
+def selected(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("selection")
+    cfg = folder / "tiny.yaml"
+    cfg.write_text(CONFIG)
+    generate(load_experiment(cfg), folder / "data", episodes=12, workers=1, progress=False)
+    run = folder / "run"
+    done = intersect("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    return folder, cfg, run, done.stdout
+
+
+def test_every_iteration_is_driven_and_the_best_becomes_the_runs_model(selected, tmp_path):
+    folder, _, run, stdout = selected
+    record = json.loads((run / "selection.json").read_text())
+    assert [r["iteration"] for r in record["rows"]] == [1, 2, 3]
+    chosen = record["selected"]
+    assert chosen == best_iteration(record["rows"])["iteration"]
+    assert f"model in {run / 'selected'}" in stdout and f"iteration {chosen})" in stdout
+    kept = load_file(run / "iterations" / f"{chosen:02d}" / "model.safetensors")
+    model, _, info = load_model(run)
+    assert all(torch.equal(kept[k], v) for k, v in model.state_dict().items())
+    last = load_file(run / "checkpoint" / "model.safetensors")
+    assert all(torch.equal(last[k], load_file(run / "iterations" / "03" / "model.safetensors")[k]) for k in last)
+    # a row is what `intersect simulate` measures for that iteration's model on the validation stream
+    row = record["rows"][1]
+    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"), "--stream",
+                     "validation", "--scenarios", "4", "--batch", "2", "--workers", "1", "--no-progress",
+                     "--out", str(tmp_path / "eval"))
+    assert done.returncode == 0, done.stderr
+    episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
+    assert episodes["collision"].mean() == pytest.approx(row["collision_rate"])
+    assert episodes["length_s"].mean() == pytest.approx(row["mean_length_s"])
+
+
+def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(selected):
+    folder, cfg, run, _ = selected
+    again = intersect("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
+                      "--no-progress", "--workers", "1")
+    assert again.returncode == 0, again.stderr
+    assert "selection: iteration" not in again.stdout
+    longer = folder / "longer.yaml"
+    longer.write_text(CONFIG.replace("iterations: 3", "iterations: 4"))
+    done = intersect("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    assert "iteration 4/4" in done.stdout and "iteration 1/4" not in done.stdout
+    record = json.loads((run / "selection.json").read_text())
+    assert [r["iteration"] for r in record["rows"]] == [1, 2, 3, 4]
+    assert record["selected"] == best_iteration(record["rows"])["iteration"]
+
+
+def test_selection_with_dagger_is_one_line(selected, tmp_path):
+    folder, _, _, _ = selected
+    both = tmp_path / "both.yaml"
+    both.write_text(CONFIG + "dagger:\n  rounds: 1\n")
+    done = intersect("train", "--config", str(both), "--dataset", str(folder / "data"), "--out",
+                     str(tmp_path / "run"), "--no-progress", "--workers", "1")
+    assert done.returncode == 2 and "selection and dagger cannot be combined" in done.stderr
+    assert done.stderr.count("\n") == 1
+
+
+def test_a_run_that_kept_no_iterations_is_refused_by_selection(selected, tmp_path):
+    folder, _, _, _ = selected
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(TINY.replace("iterations: 1", "iterations: 2").replace("steps_per_iteration: 30",
+                                                                           "steps_per_iteration: 5"))
+    run = tmp_path / "run"
+    assert intersect("train", "--config", str(plain), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress").returncode == 0
+    with_selection = tmp_path / "with.yaml"
+    with_selection.write_text(plain.read_text() + "selection:\n  scenarios: 2\n  batch: 2\n")
+    done = intersect("train", "--config", str(with_selection), "--dataset", str(folder / "data"), "--out",
+                     str(run), "--no-progress", "--workers", "1")
+    assert done.returncode == 2 and "no model kept for iteration 1" in done.stderr
+    assert done.stderr.count("\n") == 1
