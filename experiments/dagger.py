@@ -227,6 +227,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     if selection.scenarios:
         record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say)
         return {**info, "selected_iteration": record["selected"]}
+    shutil.rmtree(out / "selected", ignore_errors=True)  # chosen when selection was on: not the model now
     if dagger.rounds == 0:
         return info
     setting = {"dagger": asdict(dagger), "env": asdict(env), "scenario": asdict(scenario), "aim": asdict(aim)}

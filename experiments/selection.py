@@ -1,8 +1,9 @@
 """Choosing the model among a run's iterations by driving it: closed-loop validation.
 
-A model's collision rate in SUMO moves a lot from one iteration's weights to the next (the CPU
-default's seed-0 run: 0.150, 0.297 and 0.263 on the same 300 test scenarios after iterations 10, 11
-and 12) while its training loss hardly does. With `selection.scenarios: N` every iteration's model
+A model's collision rate in SUMO moves a lot from one iteration's weights to the next while its
+training loss hardly does (the CPU default's seed-0 run, a model every 250 steps: 0.143 to 0.373 of
+the same 300 test scenarios from the 750th step on; the rates on validation scenarios follow the
+test rates, correlation 0.93). With `selection.scenarios: N` every iteration's model
 is kept, each drives N scenarios of a stream of their own ('validation': neither the training data's
 nor the test scenarios), and the one with the lowest collision rate (ties: the shortest mean episode)
 becomes the run's model (`<run>/selected/`). Not in the paper, which uses the last weights;

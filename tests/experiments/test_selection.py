@@ -92,6 +92,18 @@ def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(
     record = json.loads((run / "selection.json").read_text())
     assert [r["iteration"] for r in record["rows"]] == [1, 2, 3, 4]
     assert record["selected"] == best_iteration(record["rows"])["iteration"]
+    # selection turned off: the run's model is its last weights again; on again: nothing re-measured
+    off = folder / "off.yaml"
+    off.write_text(longer.read_text().replace("selection:\n  scenarios: 4", "selection:\n  scenarios: 0"))
+    done = intersect("train", "--config", str(off), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    model, _, _ = load_model(run)
+    last = load_file(run / "checkpoint" / "model.safetensors")
+    assert not (run / "selected").exists() and all(torch.equal(last[k], v) for k, v in model.state_dict().items())
+    done = intersect("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode == 0 and "selection: iteration" not in done.stdout and (run / "selected").is_dir()
 
 
 def test_selection_with_dagger_is_one_line(selected, tmp_path):
