@@ -109,9 +109,13 @@ def _job(args: argparse.Namespace, network: str, controller: str, trajectories: 
                        ensemble_age_weight=getattr(args, "ensemble_age_weight", None))
 
 
+def _check_stream(stream: str) -> None:
+    if stream not in CLI_STREAMS:
+        raise ConfigError(f"unknown scenario stream '{stream}' (known: {', '.join(CLI_STREAMS)})")
+
+
 def _validate(args: argparse.Namespace) -> None:
-    if args.stream not in CLI_STREAMS:
-        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: {', '.join(CLI_STREAMS)})")
+    _check_stream(args.stream)
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     ScenarioConfig(n_vehicles=args.vehicles)
@@ -191,8 +195,7 @@ def cmd_imitation(args: argparse.Namespace) -> None:
 
     from experiments.imitation import imitation
 
-    if args.stream not in CLI_STREAMS:
-        raise ConfigError(f"unknown scenario stream '{args.stream}' (known: {', '.join(CLI_STREAMS)})")
+    _check_stream(args.stream)
     if args.scenarios < 1:
         raise ConfigError(f"--scenarios must be >= 1, got {args.scenarios}")
     torch.set_num_threads(1)

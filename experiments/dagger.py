@@ -28,9 +28,9 @@ from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, Dataset, Dataset
                         write_json_atomic, write_shard)
 from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
+from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord, stacked_states
-from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import EpisodeContext, Observation

@@ -64,6 +64,7 @@ ERROR_CASES = {
     "sumo cannot start": (["--net-file", _bad_net], "SUMO could not start"),
     "unwritable out dir": (["--out", _file_in_the_way], "cannot create output folder"),
     "bad option value": (["--scenarios", "many"], "invalid int value"),
+    "internal stream": (["--stream", "rollout"], "unknown scenario stream 'rollout' (known: test, train, validation)"),
 }
 
 
