@@ -1,7 +1,7 @@
 # The CPU default: a Decision Transformer small enough to train on 2 cores in about 20 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.150, 0.220, 0.323 (train seeds 0, 1, 2) with
-# the action chunks below, 0.257 and 0.327 (seeds 0, 1) without them.
+# Measured (300 test scenarios, README): collision rate 0.150, 0.063, 0.147 (train seeds 0, 1, 2) for
+# the model chosen by `selection:`; 0.150, 0.220, 0.333 for the same runs' last weights.
 env:
   network: four_way
 scenario:
