@@ -1,7 +1,7 @@
 # The CPU default: a Decision Transformer small enough to train on 2 cores in about 20 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.150, 0.063, 0.147 (train seeds 0, 1, 2) for
-# the model chosen by `selection:`; 0.150, 0.220, 0.333 for the same runs' last weights.
+# Measured (300 test scenarios, README): collision rate 0.107, 0.063, 0.130 (train seeds 0, 1, 2) for
+# the model chosen by `selection:` among 40; 0.157, 0.220, 0.333 for the same runs' last weights.
 env:
   network: four_way
 scenario:
@@ -21,8 +21,8 @@ model:
   action_horizon: 20      # predict 2 s of accelerations; rollouts command the age-weighted mean (README)
   ensemble_age_weight: 0.3
 train:
-  iterations: 20          # 20 x 250 steps: the same 5,000 steps as 10 x 500, a kept model every 250
-  steps_per_iteration: 250
+  iterations: 40          # 40 x 125 steps: the same 5,000 steps as 10 x 500, a kept model every 125
+  steps_per_iteration: 125
   batch_size: 32
   sequence_steps: 40      # 2 x context: every position trains with its own sliding window
   change_weight: 10.0     # stress the steps where AIM's acceleration changes (see TrainConfig)
@@ -30,7 +30,7 @@ train:
   warmup_steps: 500
   seed: 0
 selection:
-  scenarios: 200          # every iteration's model drives 200 validation scenarios; the safest is the model
+  scenarios: 200          # each of the 40 models drives 200 validation scenarios; the safest is the model
   seed: 0
 evaluate:
   collision_shares: [0.10]   # this dataset holds 10 % collision episodes: Table I has one row
