@@ -1,7 +1,7 @@
-# The CPU default: a Decision Transformer small enough to train on 2 cores in about 20 minutes.
+# The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 25 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.107, 0.063, 0.130 (train seeds 0, 1, 2) for
-# the model chosen by `selection:` among 40; 0.157, 0.220, 0.333 for the same runs' last weights.
+# Measured (300 test scenarios, README): collision rate 0.107, 0.063, 0.080, 0.107 (train seeds 0-3) for
+# the model chosen by `selection:`; 0.157, 0.220, 0.333, 0.250 for the same runs' last weights.
 env:
   network: four_way
 scenario:
@@ -30,7 +30,9 @@ train:
   warmup_steps: 500
   seed: 0
 selection:
-  scenarios: 200          # each of the 40 models drives 200 validation scenarios; the safest is the model
+  scenarios: 200          # each of the 40 models drives 200 validation scenarios,
   seed: 0
+  finalists: 6            # the best 6 of them 400 more; the safest over all 600 is the model
+  finalist_scenarios: 400
 evaluate:
   collision_shares: [0.10]   # this dataset holds 10 % collision episodes: Table I has one row

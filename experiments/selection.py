@@ -9,9 +9,15 @@ nor the test scenarios), and the one with the lowest collision rate (ties: the s
 becomes the run's model (`<run>/selected/`). Not in the paper, which uses the last weights;
 `selection.scenarios: 0` (the default) is that.
 
-Each iteration's result is recorded in `<run>/selection.json` as soon as it is measured, so an
-interrupted selection goes on where it stopped, and a run continued with more iterations measures
-only the new ones.
+With `selection.finalists: F` the choice has a second round: the best F iterations by the first
+round (the same rule) drive `finalist_scenarios` more validation scenarios (seed `seed + 1`, so none
+repeats), and the run's model is the finalist with the lowest collision rate over both rounds
+together. The best of many candidates on few scenarios is partly the luckiest (the winner's curse);
+more scenarios for the few that can win cost little: 6 x 400 scenarios beside 40 x 200.
+
+Each result is recorded in `<run>/selection.json` as soon as it is measured, so an interrupted
+selection goes on where it stopped, and a run continued with more iterations measures only the new
+ones (and the finalists not measured yet).
 """
 from __future__ import annotations
 
@@ -37,12 +43,25 @@ class SelectionConfig:
     """Seed of the validation scenarios (stream 'validation')."""
     batch: int = 50
     """Episodes played at once, one forward pass per step (one SUMO worker per batch)."""
+    finalists: int = 0
+    """Iterations, the best by the first round, that drive `finalist_scenarios` more; 0: one round."""
+    finalist_scenarios: int = 400
+    """Validation scenarios (seed `seed + 1`) of each finalist in the second round."""
 
     def __post_init__(self) -> None:
         if self.scenarios < 0 or self.seed < 0:
             raise ConfigError(f"selection.scenarios and selection.seed must be >= 0, got {self.scenarios}, {self.seed}")
         if self.batch < 1:
             raise ConfigError(f"selection.batch must be >= 1, got {self.batch}")
+        if self.finalists < 0 or self.finalist_scenarios < 1:
+            raise ConfigError(f"selection.finalists must be >= 0 and selection.finalist_scenarios >= 1, got "
+                              f"{self.finalists}, {self.finalist_scenarios}")
+        if self.finalists and not self.scenarios:
+            raise ConfigError("selection.finalists needs selection.scenarios > 0 (the first round)")
+
+    def first_round(self) -> dict:
+        """The settings the first round's measurements depend on."""
+        return {"scenarios": self.scenarios, "seed": self.seed, "batch": self.batch}
 
 
 def best_iteration(rows: list[dict]) -> dict:
@@ -51,14 +70,36 @@ def best_iteration(rows: list[dict]) -> dict:
     return min(rows, key=lambda r: (r["collision_rate"], r["mean_length_s"], r["iteration"]))
 
 
+def pooled(row: dict, first_scenarios: int) -> dict:
+    """A finalist's row with its rates over both rounds' scenarios together."""
+    final, n2 = row["final"], row["final"]["scenarios"]
+    n = first_scenarios + n2
+    return {"iteration": row["iteration"],
+            "collision_rate": (row["collision_rate"] * first_scenarios + final["collision_rate"] * n2) / n,
+            "mean_length_s": (row["mean_length_s"] * first_scenarios + final["mean_length_s"] * n2) / n}
+
+
+def _drive(folder: Path, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig, scenario: ScenarioConfig,
+           workers: int, progress: bool) -> dict:
+    job = SimulateJob(controller="dt", scenarios=scenarios, seed=seed, stream="validation", env=env,
+                      scenario=scenario, model_path=str(folder), batch=cfg.batch)
+    episodes, _ = simulate(job, workers, progress=progress)
+    return {"collision_rate": float(episodes["collision"].mean()), "mean_length_s": float(episodes["length_s"].mean())}
+
+
 def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfig, scenario: ScenarioConfig,
                  workers: int = 1, progress: bool = True, say=lambda text: print(text, flush=True)) -> dict:
-    """Measure the iterations of run `out` not yet measured, put the best one in `out/selected/` and
-    return the selection record (the setting, one row per iteration, the one chosen)."""
-    setting = json.loads(json.dumps({"selection": asdict(cfg), "env": asdict(env), "scenario": asdict(scenario)}))
+    """Measure the iterations of run `out` not yet measured (and the finalists, with `cfg.finalists`),
+    put the best one in `out/selected/` and return the selection record (the setting, one row per
+    iteration, the one chosen)."""
+    setting = json.loads(json.dumps({"selection": cfg.first_round(), "env": asdict(env), "scenario": asdict(scenario)}))
     path = out / "selection.json"
     record = json.loads(path.read_text()) if path.is_file() else {}
     rows = {r["iteration"]: r for r in record.get("rows", [])} if record.get("setting") == setting else {}
+
+    def save() -> None:
+        write_json_atomic({"setting": setting, "rows": [rows[i] for i in sorted(rows)]}, path)
+
     for it in range(1, iterations + 1):
         folder = out / "iterations" / f"{it:02d}"
         if it in rows:
@@ -66,18 +107,35 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
         if not (folder / "model.json").is_file():
             raise ConfigError(f"{out} has no model kept for iteration {it} (trained without selection); "
                               f"choose another --out or remove it")
-        job = SimulateJob(controller="dt", scenarios=cfg.scenarios, seed=cfg.seed, stream="validation", env=env,
-                          scenario=scenario, model_path=str(folder), batch=cfg.batch)
-        episodes, _ = simulate(job, workers, progress=progress)
-        rows[it] = {"iteration": it, "collision_rate": float(episodes["collision"].mean()),
-                    "mean_length_s": float(episodes["length_s"].mean())}
+        rows[it] = {"iteration": it, **_drive(folder, cfg.scenarios, cfg.seed, cfg, env, scenario, workers, progress)}
         say(f"selection: iteration {it}/{iterations}: collision rate {rows[it]['collision_rate']:.3f}, "
             f"mean length {rows[it]['mean_length_s']:.2f} s on {cfg.scenarios} validation scenarios")
-        write_json_atomic({"setting": setting, "rows": [rows[i] for i in sorted(rows)]}, path)
+        save()
     measured = [rows[i] for i in range(1, iterations + 1)]
     best = best_iteration(measured)
+    if cfg.finalists:
+        best = _final_round(out, measured, save, cfg, env, scenario, workers, progress, say)
     copy_model(out / "iterations" / f"{best['iteration']:02d}", out / "selected")
     record = {"setting": setting, "rows": [rows[i] for i in sorted(rows)], "selected": best["iteration"]}
     write_json_atomic(record, path)
     say(f"selection: the model of iteration {best['iteration']} is the run's model ({out / 'selected'})")
     return record
+
+
+def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, env: EnvConfig,
+                 scenario: ScenarioConfig, workers: int, progress: bool, say) -> dict:
+    """Drive the best `cfg.finalists` of the first round on `cfg.finalist_scenarios` more scenarios;
+    returns the finalists' best row over both rounds."""
+    finalists = sorted(measured, key=lambda r: (r["collision_rate"], r["mean_length_s"], r["iteration"]))[:cfg.finalists]
+    for row in finalists:
+        if row.get("final", {}).get("scenarios") == cfg.finalist_scenarios:
+            continue
+        folder = out / "iterations" / f"{row['iteration']:02d}"
+        row["final"] = {"scenarios": cfg.finalist_scenarios,
+                        **_drive(folder, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, workers, progress)}
+        both = pooled(row, cfg.scenarios)
+        say(f"selection: finalist iteration {row['iteration']}: collision rate {row['final']['collision_rate']:.3f} "
+            f"on {cfg.finalist_scenarios} more scenarios, {both['collision_rate']:.3f} on all "
+            f"{cfg.scenarios + cfg.finalist_scenarios}")
+        save()
+    return best_iteration([pooled(r, cfg.scenarios) for r in finalists])

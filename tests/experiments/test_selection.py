@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pandas as pd
 import pytest
@@ -11,7 +12,7 @@ from safetensors.torch import load_file
 from dt.train import load_model
 from experiments.config import load_experiment
 from experiments.generate import generate
-from experiments.selection import SelectionConfig, best_iteration
+from experiments.selection import SelectionConfig, best_iteration, pooled
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from tests.cli import intersect
@@ -32,6 +33,22 @@ def test_the_lowest_collision_rate_wins_then_the_shortest_episodes_then_the_earl
     assert best_iteration(rows[:2])["iteration"] == 2
     with pytest.raises(ConfigError, match="selection.scenarios"):
         SelectionConfig(scenarios=-1)
+
+
+def test_finalists_are_judged_on_both_rounds_together():
+    rows = [{"iteration": 1, "collision_rate": 0.05, "mean_length_s": 20.0,
+             "final": {"scenarios": 300, "collision_rate": 0.15, "mean_length_s": 21.0}},
+            {"iteration": 2, "collision_rate": 0.10, "mean_length_s": 22.0,
+             "final": {"scenarios": 300, "collision_rate": 0.10, "mean_length_s": 22.0}}]
+    both = [pooled(r, 100) for r in rows]
+    assert both[0]["collision_rate"] == pytest.approx((5 + 45) / 400)
+    assert both[0]["mean_length_s"] == pytest.approx((2000 + 6300) / 400)
+    assert best_iteration(rows)["iteration"] == 1 and best_iteration(both)["iteration"] == 2
+    for bad in ({"finalists": -1}, {"finalists": 2, "finalist_scenarios": 0}):
+        with pytest.raises(ConfigError, match="selection.finalist"):
+            SelectionConfig(scenarios=10, **bad)
+    with pytest.raises(ConfigError, match="needs selection.scenarios"):
+        SelectionConfig(finalists=2)
 
 
 def test_validation_scenarios_are_neither_training_nor_test_scenarios():
@@ -130,3 +147,40 @@ def test_a_run_that_kept_no_iterations_is_refused_by_selection(selected, tmp_pat
                      str(run), "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "no model kept for iteration 1" in done.stderr
     assert done.stderr.count("\n") == 1
+
+
+def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_model(selected, tmp_path):
+    folder, _, original, _ = selected
+    run = tmp_path / "run"
+    shutil.copytree(original, run)
+    first = {r["iteration"]: r for r in json.loads((run / "selection.json").read_text())["rows"]}
+    final = tmp_path / "final.yaml"
+    # (the run as the tests above left it: 3 iterations, or 4 after the longer run)
+    final.write_text(CONFIG.replace("iterations: 3", f"iterations: {len(first)}")
+                     + "  finalists: 2\n  finalist_scenarios: 3\n")
+    done = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    assert "selection: iteration" not in done.stdout  # the first round is kept
+    assert done.stdout.count("selection: finalist iteration") == 2
+    record = json.loads((run / "selection.json").read_text())
+    rows = {r["iteration"]: r for r in record["rows"]}
+    finalists = sorted(first.values(), key=lambda r: (r["collision_rate"], r["mean_length_s"], r["iteration"]))[:2]
+    assert sorted(i for i, r in rows.items() if "final" in r) == sorted(r["iteration"] for r in finalists)
+    assert all(rows[i]["collision_rate"] == first[i]["collision_rate"] for i in rows)
+    assert record["selected"] == best_iteration([pooled(rows[r["iteration"]], 4) for r in finalists])["iteration"]
+    # a finalist's second round is what `intersect simulate` measures on validation seed 1
+    it = finalists[1]["iteration"]
+    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / f"{it:02d}"), "--stream",
+                     "validation", "--seed", "1", "--scenarios", "3", "--batch", "2", "--workers", "1",
+                     "--no-progress", "--out", str(tmp_path / "eval"))
+    assert done.returncode == 0, done.stderr
+    episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
+    assert episodes["collision"].mean() == pytest.approx(rows[it]["final"]["collision_rate"])
+    assert episodes["length_s"].mean() == pytest.approx(rows[it]["final"]["mean_length_s"])
+    kept = load_file(run / "iterations" / f"{record['selected']:02d}" / "model.safetensors")
+    model, _, _ = load_model(run)
+    assert all(torch.equal(kept[k], v) for k, v in model.state_dict().items())
+    again = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
+                      "--no-progress", "--workers", "1")
+    assert again.returncode == 0 and "selection:" in again.stdout and "finalist iteration" not in again.stdout
