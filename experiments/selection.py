@@ -64,10 +64,15 @@ class SelectionConfig:
         return {"scenarios": self.scenarios, "seed": self.seed, "batch": self.batch}
 
 
+def rank(row: dict) -> tuple:
+    """Better rows first: the lower collision rate; among equal rates, the shorter mean episode, then
+    the earlier iteration."""
+    return row["collision_rate"], row["mean_length_s"], row["iteration"]
+
+
 def best_iteration(rows: list[dict]) -> dict:
-    """The row with the lowest collision rate; among equal rates, the shortest mean episode, then the
-    earliest iteration."""
-    return min(rows, key=lambda r: (r["collision_rate"], r["mean_length_s"], r["iteration"]))
+    """The best row by `rank`."""
+    return min(rows, key=rank)
 
 
 def pooled(row: dict, first_scenarios: int) -> dict:
@@ -97,8 +102,10 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
     record = json.loads(path.read_text()) if path.is_file() else {}
     rows = {r["iteration"]: r for r in record.get("rows", [])} if record.get("setting") == setting else {}
 
-    def save() -> None:
-        write_json_atomic({"setting": setting, "rows": [rows[i] for i in sorted(rows)]}, path)
+    def save(**chosen) -> dict:
+        record = {"setting": setting, "rows": [rows[i] for i in sorted(rows)], **chosen}
+        write_json_atomic(record, path)
+        return record
 
     for it in range(1, iterations + 1):
         folder = out / "iterations" / f"{it:02d}"
@@ -112,12 +119,12 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
             f"mean length {rows[it]['mean_length_s']:.2f} s on {cfg.scenarios} validation scenarios")
         save()
     measured = [rows[i] for i in range(1, iterations + 1)]
-    best = best_iteration(measured)
     if cfg.finalists:
         best = _final_round(out, measured, save, cfg, env, scenario, workers, progress, say)
+    else:
+        best = best_iteration(measured)
     copy_model(out / "iterations" / f"{best['iteration']:02d}", out / "selected")
-    record = {"setting": setting, "rows": [rows[i] for i in sorted(rows)], "selected": best["iteration"]}
-    write_json_atomic(record, path)
+    record = save(selected=best["iteration"])
     say(f"selection: the model of iteration {best['iteration']} is the run's model ({out / 'selected'})")
     return record
 
@@ -126,7 +133,7 @@ def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, en
                  scenario: ScenarioConfig, workers: int, progress: bool, say) -> dict:
     """Drive the best `cfg.finalists` of the first round on `cfg.finalist_scenarios` more scenarios;
     returns the finalists' best row over both rounds."""
-    finalists = sorted(measured, key=lambda r: (r["collision_rate"], r["mean_length_s"], r["iteration"]))[:cfg.finalists]
+    finalists = sorted(measured, key=rank)[:cfg.finalists]
     for row in finalists:
         if row.get("final", {}).get("scenarios") == cfg.finalist_scenarios:
             continue
