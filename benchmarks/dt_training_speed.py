@@ -33,17 +33,18 @@ def make_reference(cfg):
     return DecisionTransformerModel(ref)
 
 
-def batches(cfg, batch: int, count: int, seed: int = 0):
+def batches(cfg, batch: int, count: int, seed: int = 0, steps: int | None = None):
+    """`count` batches of random inputs of `steps` time steps (default: the context K)."""
     g = torch.Generator().manual_seed(seed)
-    k = cfg.context_k
+    k = steps or cfg.context_k
     return [(torch.randn(batch, k, 1, generator=g), torch.randn(batch, k, cfg.state_dim, generator=g),
              torch.tanh(torch.randn(batch, k, cfg.n_slots, generator=g)), torch.randint(0, 500, (batch, k), generator=g))
             for _ in range(count)]
 
 
-def step_ours(model, opt, b, bf16: bool) -> None:
+def step_ours(model, opt, b, bf16: bool, autocast=None) -> None:
     r, s, a, t = b
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with autocast or torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         pred = model(r, s, a, t)
     loss = ((pred.float() - a) ** 2).mean()
     opt.zero_grad(set_to_none=True)

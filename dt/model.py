@@ -99,13 +99,28 @@ class DTConfig:
         return self.n_slots * FEATURES_PER_SLOT
 
 
+DROPOUT_BITS = 15
+"""Random bits per dropout decision (p is rounded to a multiple of 2^-15)."""
+
+
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Inverted dropout with its mask drawn as uniform < 1 - p: the same distribution as F.dropout,
-    and on CPU (where the mask of the attention weights dominates) about 1.7x cheaper to draw."""
+    """Inverted dropout: each element kept with probability 1 - p and scaled by 1 / (1 - p), as
+    F.dropout does, with the mask of `keep_mask`."""
     if not training or p == 0.0:
         return x
-    keep = torch.rand_like(x) >= p
-    return x * keep / (1.0 - p)
+    return torch.where(keep_mask(x.shape, p, x.device), x, 0.0) * (1.0 / (1.0 - p))
+
+
+def keep_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
+    """Boolean tensor of `shape`, each element True with probability 1 - p (p rounded to 2^-15). The
+    decisions are 15 bits each of 64-bit random integers, four per draw: the CPU generator draws one
+    number at a time on one core, and with one draw per element (`rand_like`) drawing the masks, the
+    attention weights' above all, was the largest single cost of a dt_cpu training step (29 % of its
+    CPU time in torch's profiler). `benchmarks/dt_dropout_speed.py` times both."""
+    n = math.prod(shape)
+    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_()  # bits 0-62 random
+    bits = words.view(torch.int16)[:n].view(shape) & ((1 << DROPOUT_BITS) - 1)
+    return bits >= round(p * (1 << DROPOUT_BITS))
 
 
 def window_mask(n_steps: int, k: int, device: torch.device | None = None) -> torch.Tensor | None:
@@ -131,11 +146,12 @@ class SelfAttention(nn.Module):
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))  # (B, nh, T, hs)
-        if self.training and self.p_drop > 0:
-            att = (q @ k.transpose(-2, -1)) * (1.0 / (k.shape[-1] ** 0.5))  # (B, nh, T, T)
+        if self.training and self.p_drop > 0:  # dropout on the attention weights: formed explicitly
+            att = (q * (1.0 / (k.shape[-1] ** 0.5))) @ k.transpose(-2, -1)  # (B, nh, T, T)
             allowed = torch.ones(t, t, dtype=torch.bool, device=x.device).tril() if mask is None else mask
-            att = dropout(att.masked_fill(~allowed, float("-inf")).softmax(dim=-1), self.p_drop, True)
-            y = att @ v
+            att = att.masked_fill(~allowed, float("-inf")).softmax(dim=-1)
+            # dropout's 1 / (1 - p) applied to the (T/hs times smaller) output instead of the weights
+            y = (torch.where(keep_mask(att.shape, self.p_drop, x.device), att, 0.0) @ v) * (1.0 / (1.0 - self.p_drop))
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None)
         y = y.transpose(1, 2).contiguous().view(b, t, c)  # (B, T, C)

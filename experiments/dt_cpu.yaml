@@ -1,7 +1,7 @@
-# The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 25 minutes.
+# The CPU default: a Decision Transformer small enough to train and choose on 2 cores in 21-25 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.107, 0.063, 0.080, 0.107 (train seeds 0-3) for
-# the model chosen by `selection:`; 0.157, 0.220, 0.333, 0.250 for the same runs' last weights.
+# Measured (300 test scenarios, README): collision rate 0.117, 0.093, 0.057, 0.110 (train seeds 0-3) for
+# the model chosen by `selection:`; 0.117 (the same model), 0.267, 0.320, 0.260 for the same runs' last weights.
 env:
   network: four_way
 scenario:

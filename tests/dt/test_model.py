@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from dt.model import DecisionTransformer, DTConfig, KVCache, state_features, window_mask
+from dt.model import DecisionTransformer, DTConfig, KVCache, dropout, keep_mask, state_features, window_mask
 from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 
@@ -198,3 +198,38 @@ def test_an_unknown_state_encoder_is_refused():
         DTConfig(state_encoder="graph")
     with pytest.raises(ConfigError, match="vehicle_embd"):
         DTConfig(state_encoder="vehicles", vehicle_embd=30, vehicle_heads=4)
+
+
+def test_dropout_zeroes_a_share_p_and_keeps_the_mean():
+    torch.manual_seed(0)
+    x = torch.ones(400_001)  # not a multiple of the four decisions per random draw
+    y = dropout(x, 0.1, training=True)
+    assert y.shape == x.shape
+    assert abs(float((y == 0).float().mean()) - 0.1) < 0.003  # 6 standard errors
+    assert torch.allclose(y[y != 0], torch.tensor(1 / 0.9))
+    assert abs(float(y.mean()) - 1.0) < 0.005
+    assert torch.equal(dropout(x, 0.1, training=False), x)
+
+
+def test_dropout_masks_follow_the_seed_and_differ_between_draws():
+    torch.manual_seed(3)
+    a, b = keep_mask((4, 7, 9), 0.5, torch.device("cpu")), keep_mask((4, 7, 9), 0.5, torch.device("cpu"))
+    torch.manual_seed(3)
+    assert torch.equal(a, keep_mask((4, 7, 9), 0.5, torch.device("cpu")))
+    assert not torch.equal(a, b)
+
+
+@pytest.mark.parametrize("steps", [8, 20])
+def test_the_training_attention_path_computes_what_the_fused_one_does(steps):
+    # Training with dropout takes the explicit attention path (the fused kernel has no dropout on CPU);
+    # with a dropout that drops nothing (p rounds to 0) it must give the model's evaluation output,
+    # within the causal window (8 steps) and the sliding one (20).
+    torch.manual_seed(0)
+    m = DecisionTransformer(replace(CFG, dropout=1e-9))
+    with torch.no_grad():
+        for p in m.parameters():
+            if p.dim() > 1:
+                p.normal_(0.0, 0.1)
+    x = inputs(b=2, k=steps)
+    train_out = m.train()(*x)
+    assert torch.allclose(train_out, m.eval()(*x), atol=1e-5)
