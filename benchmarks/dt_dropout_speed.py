@@ -21,7 +21,7 @@ import torch
 
 import dt.model
 from dt.model import DecisionTransformer
-from dt.train import autocast_for, window_steps
+from dt.train import uses_bf16, window_steps
 from dt_training_speed import batches, step_ours  # this folder is on sys.path when run as a script
 from experiments.config import load_experiment
 
@@ -67,7 +67,7 @@ def main() -> None:
     exp = load_experiment(args.config)
     cfg = exp.model
     seq = window_steps(cfg, exp.train) - cfg.action_horizon + 1  # the positions a training step predicts
-    autocast = autocast_for(torch.device("cpu"), exp.train.precision)
+    bf16 = uses_bf16(torch.device("cpu"), exp.train.precision)
     torch.manual_seed(0)
     models = {name: DecisionTransformer(cfg).train() for name in SIDES}
     opts = {name: torch.optim.AdamW(m.parameters(), lr=1e-4) for name, m in models.items()}
@@ -79,7 +79,7 @@ def main() -> None:
                 use(name)
                 start = time.perf_counter()
                 for b in data:
-                    step_ours(model, opts[name], b, False, autocast)
+                    step_ours(model, opts[name], b, bf16)
                 if round_:
                     seconds[name] += time.perf_counter() - start
     finally:

@@ -42,9 +42,9 @@ def batches(cfg, batch: int, count: int, seed: int = 0, steps: int | None = None
             for _ in range(count)]
 
 
-def step_ours(model, opt, b, bf16: bool, autocast=None) -> None:
+def step_ours(model, opt, b, bf16: bool) -> None:
     r, s, a, t = b
-    with autocast or torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         pred = model(r, s, a, t)
     loss = ((pred.float() - a) ** 2).mean()
     opt.zero_grad(set_to_none=True)

@@ -74,13 +74,18 @@ class TrainConfig:
             raise ConfigError(f"train.sequence_steps must be >= 0, got {self.sequence_steps}")
 
 
-def autocast_for(device: torch.device, precision: str):
-    """The autocast context of a training step."""
+def uses_bf16(device: torch.device, precision: str) -> bool:
+    """Whether a training step on `device` runs under bf16 autocast with `train.precision`."""
     if precision == "auto":
         cpu_bf16 = bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()) or bool(
             getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
         precision = "bf16" if device.type == "cuda" or cpu_bf16 else "fp32"
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    return precision == "bf16"
+
+
+def autocast_for(device: torch.device, precision: str):
+    """The autocast context of a training step."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=uses_bf16(device, precision))
 
 
 def pick_device(name: str) -> torch.device:

@@ -221,7 +221,7 @@ def test_dropout_masks_follow_the_seed_and_differ_between_draws():
 
 @pytest.mark.parametrize("steps", [8, 20])
 def test_the_training_attention_path_computes_what_the_fused_one_does(steps):
-    # Training with dropout takes the explicit attention path (the fused kernel has no dropout on CPU);
+    # Training with dropout takes the explicit attention path (it forms the weights to drop them);
     # with a dropout that drops nothing (p rounds to 0) it must give the model's evaluation output,
     # within the causal window (8 steps) and the sliding one (20).
     torch.manual_seed(0)
