@@ -1,5 +1,7 @@
 """Decision Transformer rollout throughput: episodes/s of `intersect simulate --controller dt` for 100
-episodes, with the key/value cache against recomputing the whole K-step window every step, in one run.
+episodes, with the key/value cache as it is, as it was before its step was rewritten (torch's fused
+attention kernel on keys stored untransposed, all three new tokens through the last block, states
+stacked per observation: kept here), and recomputing the whole K-step window every step, in one run.
 
 Usage: python benchmarks/dt_rollout_speed.py [--model RUN_DIR] [--config experiments/dt_cpu.yaml]
                                              [--episodes 100] [--workers 2] [--rounds 2]
@@ -18,12 +20,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from dt.policy import BatchedDT
 
 
 class RecomputedDT(BatchedDT):
-    """The policy without the cache: every step feeds the last K steps through the whole model."""
+    """The policy without the cache: every step feeds the last K steps through the whole model. Not
+    the same numbers: there the older tokens of the window see only the window, in the cache each saw
+    its own K steps."""
 
     def reset_slot(self, slot, context) -> None:
         super().reset_slot(slot, context)
@@ -55,12 +60,59 @@ class RecomputedDT(BatchedDT):
             actions[row, :w] = torch.stack(h["actions"][t0:])
             timesteps[row, :w] = torch.arange(t0, t0 + w)
             last.append(w - 1)
-        pred = m(returns, states, actions, timesteps)[torch.arange(b), torch.tensor(last)]
+        chunks = m(returns, states, actions, timesteps, chunk=True)[torch.arange(b), torch.tensor(last)]
+        pred = self._ensemble(torch.tensor(slots), chunks) if m.cfg.action_horizon > 1 else chunks[:, 0]
         out = []
         for row, (h, obs) in enumerate(zip(rows, observations)):
             h["actions"][-1], h["t"] = pred[row], h["t"] + 1
             out.append(pred[row, :len(obs.status_codes)].numpy().astype(float))
         return out
+
+
+class _FusedStep:
+    """The model's cached step as it was: scaled_dot_product_attention on keys (slots, nh, M, hs)."""
+
+    def __init__(self, model) -> None:
+        self.model, self.cfg = model, model.cfg
+
+    def step(self, cache, rows, returns, states, prev_actions, t, chunk=False):
+        m = self.model
+        x, vehicles, mask, pos, every_row = m.step_tokens(cache, rows, returns, states, prev_actions, t)
+        for block, keys, values in zip(m.blocks, cache.keys, cache.values):
+            attn, h = block.attn, block.ln1(x)
+            b, n, c = h.shape
+            q, k, v = attn.qkv(h).split(c, dim=2)
+            shape = (b, n, attn.n_head, c // attn.n_head)
+            keys[rows[:, None], :, pos], values[rows[:, None], :, pos] = k.view(shape), v.view(shape)
+            past_k, past_v = (keys, values) if every_row else (keys[rows], values[rows])
+            y = F.scaled_dot_product_attention(q.view(shape).transpose(1, 2), past_k, past_v, attn_mask=mask)
+            x = x + attn.proj(y.transpose(1, 2).reshape(b, n, c))
+            x = x + block.out(F.gelu(block.fc(block.ln2(x))))
+        return m._head(x[:, 2], vehicles, chunk)
+
+
+class FusedStepDT(BatchedDT):
+    """The cached policy as it was (see the module docstring)."""
+
+    def __init__(self, model_path) -> None:
+        super().__init__(model_path)
+        self.model = _FusedStep(self.model)
+
+    def _grow(self, slots: int) -> None:
+        if self.cache is not None:  # back to the layout the parent class copies from
+            self.cache.keys = [k.transpose(-2, -1) for k in self.cache.keys]
+        super()._grow(slots)
+        self.cache.keys = [k.transpose(-2, -1).contiguous() for k in self.cache.keys]  # (slots, nh, M, hs)
+
+    def _inputs(self, observations, hist):
+        if any(len(o.status_codes) != self.model.cfg.n_slots for o in observations):
+            return super()._inputs(observations, hist)
+        from dt.model import state_features
+
+        feats = state_features(torch.from_numpy(np.stack([o.state for o in observations])),
+                               torch.from_numpy(np.stack([o.status for o in observations])),
+                               torch.from_numpy(np.stack([o.route_pos_m for o in observations])))
+        return self.norm.states(feats).float()
 
 
 def fresh_model(config: str, folder: Path) -> Path:
@@ -112,18 +164,25 @@ def main() -> None:
     batch = -(-args.episodes // args.workers)
     chunks = [list(range(k, min(k + batch, args.episodes))) for k in range(0, args.episodes, batch)]
     ctx = multiprocessing.get_context("spawn")
-    seconds = {"kv cache": 0.0, "recomputed window": 0.0}
+    sides = {"kv cache": BatchedDT, "kv cache as before": FusedStepDT, "recomputed window": RecomputedDT}
+    seconds = dict.fromkeys(sides, 0.0)
+    collided = {}
     for _ in range(args.rounds):
-        for name, policy in (("kv cache", BatchedDT), ("recomputed window", RecomputedDT)):
+        for name, policy in sides.items():
             start = time.perf_counter()
             with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx) as pool:
-                list(pool.map(play, [model] * len(chunks), chunks, [policy] * len(chunks)))
+                flags = list(pool.map(play, [model] * len(chunks), chunks, [policy] * len(chunks)))
             seconds[name] += time.perf_counter() - start
+            collided[name] = [f for chunk in flags for f in chunk]
     n = args.rounds * args.episodes
     print(f"{args.episodes} episodes, {args.workers} workers x batch {batch}, model {model}")
     for name, s in seconds.items():
-        print(f"{name:18s} {n / s:7.1f} episodes/s  ({s / args.rounds:.1f} s per {args.episodes} episodes)")
-    print(f"ratio kv cache / recomputed: {seconds['recomputed window'] / seconds['kv cache']:.2f}")
+        print(f"{name:18s} {n / s:7.1f} episodes/s  ({s / args.rounds:.1f} s per {args.episodes} episodes; "
+              f"{sum(collided[name])} collisions)")
+    print(f"ratio kv cache / as before: {seconds['kv cache as before'] / seconds['kv cache']:.2f}; "
+          f"/ recomputed: {seconds['recomputed window'] / seconds['kv cache']:.2f}")
+    same = collided["kv cache as before"] == collided["kv cache"]
+    print(f"the cache as it is and as before collided in the same episodes: {'yes' if same else 'no'}")
 
 
 if __name__ == "__main__":

@@ -157,17 +157,26 @@ class SelfAttention(nn.Module):
         y = y.transpose(1, 2).contiguous().view(b, t, c)  # (B, T, C)
         return dropout(self.proj(y), self.p_drop, self.training)
 
-    def step(self, x: torch.Tensor, mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
-             rows: torch.Tensor, pos: torch.Tensor, every_row: bool) -> torch.Tensor:
-        """New tokens x (b, 3, C) of cache rows `rows`: their keys and values go into the ring (slots, nh,
-        M, hs) at `pos` (b, 3), then they attend over the ring under `mask` (b, 1, 3, M)."""
+    def step(self, x: torch.Tensor, mask: torch.Tensor, keys_t: torch.Tensor, values: torch.Tensor,
+             rows: torch.Tensor, pos: torch.Tensor, every_row: bool, last_only: bool) -> torch.Tensor:
+        """New tokens x (b, 3, C) of cache rows `rows`: their keys and values go into the ring at `pos`
+        (b, 3) (keys transposed: (slots, nh, hs, M); values (slots, nh, M, hs)), then they attend over
+        the ring under the additive `mask` (b, 1, 3, M). With `last_only` only the newest token attends
+        and its output (b, 1, C) is returned. The attention is written out: for 1-3 queries against
+        3K + 2 keys that is faster on a CPU than scaled_dot_product_attention's kernel, the more so with
+        the keys stored transposed (benchmarks/dt_rollout_speed.py times it against the kernel)."""
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         shape = (b, t, self.n_head, c // self.n_head)
-        keys[rows[:, None], :, pos], values[rows[:, None], :, pos] = k.view(shape), v.view(shape)
-        past_k, past_v = (keys, values) if every_row else (keys[rows], values[rows])
-        y = F.scaled_dot_product_attention(q.view(shape).transpose(1, 2), past_k, past_v, attn_mask=mask)
-        return self.proj(y.transpose(1, 2).reshape(b, t, c))
+        keys_t[rows[:, None], :, :, pos], values[rows[:, None], :, pos] = k.view(shape), v.view(shape)
+        past_k, past_v = (keys_t, values) if every_row else (keys_t[rows], values[rows])
+        if last_only:
+            q, mask, t = q[:, -1:], mask[:, :, -1:], 1
+        q = q.reshape(b, t, self.n_head, c // self.n_head).transpose(1, 2) * (1.0 / (shape[-1] ** 0.5))
+        att = torch.baddbmm(mask.expand(b, self.n_head, t, -1).reshape(b * self.n_head, t, -1),
+                            q.reshape(b * self.n_head, t, -1), past_k.reshape(b * self.n_head, shape[-1], -1))
+        y = torch.bmm(att.softmax(dim=-1), past_v.reshape(b * self.n_head, -1, shape[-1]))
+        return self.proj(y.view(b, self.n_head, t, -1).transpose(1, 2).reshape(b, t, c))
 
 
 class Block(nn.Module):
@@ -184,9 +193,12 @@ class Block(nn.Module):
         x = x + self.attn(self.ln1(x), mask)
         return x + dropout(self.out(F.gelu(self.fc(self.ln2(x)))), self.p_drop, self.training)
 
-    def step(self, x: torch.Tensor, mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
-             rows: torch.Tensor, pos: torch.Tensor, every_row: bool) -> torch.Tensor:
-        x = x + self.attn.step(self.ln1(x), mask, keys, values, rows, pos, every_row)
+    def step(self, x: torch.Tensor, mask: torch.Tensor, keys_t: torch.Tensor, values: torch.Tensor,
+             rows: torch.Tensor, pos: torch.Tensor, every_row: bool, last_only: bool) -> torch.Tensor:
+        """The new tokens through the block with the cached past (see SelfAttention.step); with
+        `last_only` (the last block) only the newest token's output, the one the head reads."""
+        y = self.attn.step(self.ln1(x), mask, keys_t, values, rows, pos, every_row, last_only)
+        x = (x[:, -1:] if last_only else x) + y
         return x + self.out(F.gelu(self.fc(self.ln2(x))))
 
 
@@ -273,6 +285,17 @@ class DecisionTransformer(nn.Module):
         ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots),
         or with `chunk` the predicted chunk (b, action_horizon, n_slots).
         returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
+        x, vehicles, mask, pos, every_row = self.step_tokens(cache, rows, returns, states, prev_actions, t)
+        last = len(self.blocks) - 1
+        for i, (block, keys_t, values) in enumerate(zip(self.blocks, cache.keys, cache.values)):
+            x = block.step(x, mask, keys_t, values, rows, pos, every_row, last_only=i == last)
+        return self._head(x[:, -1], vehicles, chunk)
+
+    def step_tokens(self, cache: KVCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
+                    prev_actions: torch.Tensor, t: torch.Tensor) -> tuple:
+        """A step's three new tokens (b, 3, C) and slot encodings, their places `pos` (b, 3) in the ring
+        (recorded in `cache.index`), the additive attention mask (b, 1, 3, M) over the ring, and whether
+        `rows` is every cache row in order."""
         if not self.cfg.past_actions:
             prev_actions = torch.zeros_like(prev_actions)
         state_emb, vehicles = self._encode_states(states)
@@ -290,9 +313,7 @@ class DecisionTransformer(nn.Module):
         # additive (b, 1, 3, M): made once for every layer, not converted from booleans in each
         mask = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill_(~allowed, float("-inf"))[:, None]
         every_row = rows.numel() == cache.rows and bool((rows == torch.arange(cache.rows)).all())
-        for block, keys, values in zip(self.blocks, cache.keys, cache.values):
-            x = block.step(x, mask, keys, values, rows, pos, every_row)
-        return self._head(x[:, 2], vehicles, chunk)
+        return x, vehicles, mask, pos, every_row
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -304,9 +325,10 @@ class KVCache:
 
     def __init__(self, cfg: DTConfig, slots: int, device: torch.device | str = "cpu") -> None:
         self.size, self.rows = 3 * cfg.context_k + 2, slots
-        shape = (slots, cfg.n_head, self.size, cfg.n_embd // cfg.n_head)
-        self.keys = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
-        self.values = [torch.zeros(shape, device=device) for _ in range(cfg.n_layer)]
+        hs = cfg.n_embd // cfg.n_head
+        self.keys = [torch.zeros(slots, cfg.n_head, hs, self.size, device=device) for _ in range(cfg.n_layer)]
+        """Per layer, keys transposed (slots, nh, hs, places): the layout the attention reads fastest."""
+        self.values = [torch.zeros(slots, cfg.n_head, self.size, hs, device=device) for _ in range(cfg.n_layer)]
         self.index = torch.full((slots, self.size), NO_STEP, dtype=torch.long, device=device)
         """Token index (3 t + 0/1/2 for R_t, s_t, a_t) held in each place; NO_STEP where empty."""
 

@@ -14,7 +14,7 @@ import torch
 from dt.model import KVCache, state_features
 from dt.train import load_model, model_folder
 from sumo_bridge.errors import ConfigError, SimulationError
-from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
+from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation, stacked_states
 
 _MODELS: dict[tuple[str, int], tuple] = {}
 """Models loaded in this process, by path and weights file time: each worker reads a model file once,
@@ -86,9 +86,9 @@ class BatchedDT:
         vehicle that has left (zeros, status 'left')."""
         b, n_slots = len(observations), self.model.cfg.n_slots
         if all(len(o.status_codes) == n_slots for o in observations):  # one vehicle per slot
-            feats = state_features(torch.from_numpy(np.stack([o.state for o in observations])),
-                                   torch.from_numpy(np.stack([o.status for o in observations])),
-                                   torch.from_numpy(np.stack([o.route_pos_m for o in observations])))
+            feats = state_features(torch.from_numpy(stacked_states(observations)),
+                                   torch.tensor([o.status_codes for o in observations]),
+                                   torch.tensor([o.route_pos for o in observations], dtype=torch.float64))
             return self.norm.states(feats).float()
         states = np.zeros((b, n_slots, 6))
         status = np.full((b, n_slots), LEFT, dtype=np.int8)

@@ -216,14 +216,19 @@ def save_checkpoint(folder: Path, model: DecisionTransformer, opt: torch.optim.O
     shutil.rmtree(old, ignore_errors=True)
 
 
-def copy_model(source: Path, dest: Path) -> None:
+def copy_model(source: Path, dest: Path, target_return: float | None = None) -> None:
     """Copy the model of a checkpoint folder (weights and model.json, not the optimiser) to `dest`,
-    replacing what is there; a copy interrupted half-way is never found at `dest`."""
+    replacing what is there, with `target_return` as its rollouts' default initial return-to-go if
+    given; a copy interrupted half-way is never found at `dest`."""
     tmp = dest.with_name(dest.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for name in ("model.json", "model.safetensors"):
         shutil.copy(source / name, tmp / name)
+    if target_return is not None:
+        meta = json.loads((tmp / "model.json").read_text())
+        meta["normaliser"]["target_return"] = float(target_return)
+        (tmp / "model.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     shutil.rmtree(dest, ignore_errors=True)
     os.replace(tmp, dest)
 

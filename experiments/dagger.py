@@ -30,10 +30,10 @@ from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
 from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.env import EnvConfig
-from sumo_bridge.episode import EpisodeRecord, stacked_states
+from sumo_bridge.episode import EpisodeRecord
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
-from sumo_bridge.types import EpisodeContext, Observation
+from sumo_bridge.types import EpisodeContext, Observation, stacked_states
 
 LABELLERS = {"aim-replan": AimReplanController}
 """Experts that can label a state they did not drive to (AIM's own remembers its grants)."""

@@ -23,9 +23,10 @@ from experiments.config import ExperimentConfig, resolved
 from experiments.process import settle_heap
 from experiments.registry import make_controller
 from sumo_bridge.env import IntersectionEnv
-from sumo_bridge.episode import EpisodeRecord, run_episode, stacked_states
+from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import entry_combinations, make_scenario
+from sumo_bridge.types import stacked_states
 
 
 @dataclass(frozen=True)
@@ -137,8 +138,10 @@ def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tupl
 def _lock(cfg_data: dict, out: Path) -> None:
     """Record the config a dataset folder is being made from; refuse a folder made from another."""
     lock = out / "run.json"
+    cfg_data = json.loads(json.dumps(cfg_data))  # as it reads back: lists, not tuples
     if lock.is_file():
         previous = json.loads(lock.read_text())
+        previous.get("config", {}).pop("selection", None)  # recorded until it was left out (below)
         if previous != cfg_data:
             differ = sorted(k for k in set(previous) | set(cfg_data) if previous.get(k) != cfg_data.get(k))
             raise DatasetError(f"{out} holds a dataset made from a different config (differs in: "
@@ -160,6 +163,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     run["config"].pop("model")  # how a dataset will be learnt from is not part of it either
     run["config"].pop("train")
     run["config"].pop("dagger")
+    run["config"].pop("selection")
     run["config"].pop("evaluate")
     try:
         _lock(run, out)

@@ -15,6 +15,14 @@ repeats), and the run's model is the finalist with the lowest collision rate ove
 together. The best of many candidates on few scenarios is partly the luckiest (the winner's curse);
 more scenarios for the few that can win cost little: 6 x 400 scenarios beside 40 x 200.
 
+With `selection.target_return_scales` each iteration's model drives the validation scenarios once
+per initial return-to-go, each a multiple of the model's default (the mean return of its training
+episodes), and a candidate is an (iteration, scale) pair: the return-to-go a rollout is asked for
+moves its collision rate about as much as the iteration does (the CPU default's seed-0 run, its
+models from the 9th on, 200 validation scenarios each: median 0.24 at the mean return, 643; 0.18 at
+550; 0.22 at 500), and no one value is best for every model. The chosen pair's return-to-go is
+saved with the run's model, so `--model RUN` rolls out with it. `[1.0]` (the default) is the paper's.
+
 Each result is recorded in `<run>/selection.json` as soon as it is measured, so an interrupted
 selection goes on where it stopped, and a run continued with more iterations measures only the new
 ones (and the finalists not measured yet).
@@ -47,6 +55,9 @@ class SelectionConfig:
     """Iterations, the best by the first round, that drive `finalist_scenarios` more; 0: one round."""
     finalist_scenarios: int = 400
     """Validation scenarios (seed `seed + 1`) of each finalist in the second round."""
+    target_return_scales: tuple[float, ...] = (1.0,)
+    """Initial returns-to-go each model drives with, as multiples of its default (the mean return of
+    its training episodes); the chosen one is saved with the run's model."""
 
     def __post_init__(self) -> None:
         if self.scenarios < 0 or self.seed < 0:
@@ -58,6 +69,9 @@ class SelectionConfig:
                               f"{self.finalists}, {self.finalist_scenarios}")
         if self.finalists and not self.scenarios:
             raise ConfigError("selection.finalists needs selection.scenarios > 0 (the first round)")
+        scales = self.target_return_scales
+        if not scales or any(not 0 < x <= 10 for x in scales) or len(set(scales)) != len(scales):
+            raise ConfigError(f"selection.target_return_scales must be distinct values in (0, 10], got {list(scales)}")
 
     def first_round(self) -> dict:
         """The settings the first round's measurements depend on."""
@@ -66,8 +80,14 @@ class SelectionConfig:
 
 def rank(row: dict) -> tuple:
     """Better rows first: the lower collision rate; among equal rates, the shorter mean episode, then
-    the earlier iteration."""
-    return row["collision_rate"], row["mean_length_s"], row["iteration"]
+    the earlier iteration, then the scale nearer the default."""
+    scale = scale_of(row)
+    return row["collision_rate"], row["mean_length_s"], row["iteration"], abs(scale - 1.0), scale
+
+
+def scale_of(row: dict) -> float:
+    """A row's target-return scale (rows recorded without one were driven at the default)."""
+    return row.get("target_return_scale", 1.0)
 
 
 def best_iteration(rows: list[dict]) -> dict:
@@ -79,15 +99,21 @@ def pooled(row: dict, first_scenarios: int) -> dict:
     """A finalist's row with its rates over both rounds' scenarios together."""
     final, n2 = row["final"], row["final"]["scenarios"]
     n = first_scenarios + n2
-    return {"iteration": row["iteration"],
+    return {"iteration": row["iteration"], "target_return_scale": scale_of(row),
             "collision_rate": (row["collision_rate"] * first_scenarios + final["collision_rate"] * n2) / n,
             "mean_length_s": (row["mean_length_s"] * first_scenarios + final["mean_length_s"] * n2) / n}
 
 
-def _drive(folder: Path, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig, scenario: ScenarioConfig,
-           workers: int, progress: bool) -> dict:
+def default_target_return(folder: Path) -> float:
+    """The initial return-to-go a model folder's rollouts start from unless told otherwise."""
+    return float(json.loads((folder / "model.json").read_text())["normaliser"]["target_return"])
+
+
+def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig,
+           scenario: ScenarioConfig, workers: int, progress: bool) -> dict:
+    target = None if scale == 1.0 else scale * default_target_return(folder)
     job = SimulateJob(controller="dt", scenarios=scenarios, seed=seed, stream="validation", env=env,
-                      scenario=scenario, model_path=str(folder), batch=cfg.batch)
+                      scenario=scenario, model_path=str(folder), batch=cfg.batch, target_return=target)
     episodes, _ = simulate(job, workers, progress=progress)
     return {"collision_rate": float(episodes["collision"].mean()), "mean_length_s": float(episodes["length_s"].mean())}
 
@@ -100,32 +126,44 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
     setting = json.loads(json.dumps({"selection": cfg.first_round(), "env": asdict(env), "scenario": asdict(scenario)}))
     path = out / "selection.json"
     record = json.loads(path.read_text()) if path.is_file() else {}
-    rows = {r["iteration"]: r for r in record.get("rows", [])} if record.get("setting") == setting else {}
+    kept = record.get("rows", []) if record.get("setting") == setting else []
+    rows = {(r["iteration"], scale_of(r)): r for r in kept}
+    scales, several = cfg.target_return_scales, cfg.target_return_scales != (1.0,)
 
     def save(**chosen) -> dict:
-        record = {"setting": setting, "rows": [rows[i] for i in sorted(rows)], **chosen}
+        record = {"setting": setting, "rows": [rows[k] for k in sorted(rows)], **chosen}
         write_json_atomic(record, path)
         return record
 
     for it in range(1, iterations + 1):
         folder = out / "iterations" / f"{it:02d}"
-        if it in rows:
+        if all((it, x) in rows for x in scales):
             continue
         if not (folder / "model.json").is_file():
             raise ConfigError(f"{out} has no model kept for iteration {it} (trained without selection); "
                               f"choose another --out or remove it")
-        rows[it] = {"iteration": it, **_drive(folder, cfg.scenarios, cfg.seed, cfg, env, scenario, workers, progress)}
-        say(f"selection: iteration {it}/{iterations}: collision rate {rows[it]['collision_rate']:.3f}, "
-            f"mean length {rows[it]['mean_length_s']:.2f} s on {cfg.scenarios} validation scenarios")
-        save()
-    measured = [rows[i] for i in range(1, iterations + 1)]
+        for x in scales:
+            if (it, x) in rows:
+                continue
+            row = {"iteration": it, **({"target_return_scale": x} if x != 1.0 else {}),
+                   **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, workers, progress)}
+            rows[it, x] = row
+            at = f" at {x:g} x the default return-to-go" if several else ""
+            say(f"selection: iteration {it}/{iterations}{at}: collision rate {row['collision_rate']:.3f}, "
+                f"mean length {row['mean_length_s']:.2f} s on {cfg.scenarios} validation scenarios")
+            save()
+    measured = [rows[it, x] for it in range(1, iterations + 1) for x in scales]
     if cfg.finalists:
         best = _final_round(out, measured, save, cfg, env, scenario, workers, progress, say)
     else:
         best = best_iteration(measured)
-    copy_model(out / "iterations" / f"{best['iteration']:02d}", out / "selected")
-    record = save(selected=best["iteration"])
-    say(f"selection: the model of iteration {best['iteration']} is the run's model ({out / 'selected'})")
+    folder = out / "iterations" / f"{best['iteration']:02d}"
+    scale = scale_of(best)
+    target = scale * default_target_return(folder)
+    copy_model(folder, out / "selected", target_return=None if scale == 1.0 else target)
+    record = save(selected=best["iteration"], target_return_scale=scale, target_return=target)
+    at = f" with a return-to-go of {target:.1f} ({scale:g} x its default)" if several else ""
+    say(f"selection: the model of iteration {best['iteration']}{at} is the run's model ({out / 'selected'})")
     return record
 
 
@@ -137,12 +175,14 @@ def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, en
     for row in finalists:
         if row.get("final", {}).get("scenarios") == cfg.finalist_scenarios:
             continue
-        folder = out / "iterations" / f"{row['iteration']:02d}"
+        folder, scale = out / "iterations" / f"{row['iteration']:02d}", scale_of(row)
         row["final"] = {"scenarios": cfg.finalist_scenarios,
-                        **_drive(folder, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, workers, progress)}
+                        **_drive(folder, scale, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, workers,
+                                 progress)}
         both = pooled(row, cfg.scenarios)
-        say(f"selection: finalist iteration {row['iteration']}: collision rate {row['final']['collision_rate']:.3f} "
-            f"on {cfg.finalist_scenarios} more scenarios, {both['collision_rate']:.3f} on all "
-            f"{cfg.scenarios + cfg.finalist_scenarios}")
+        at = f" at {scale:g} x the default return-to-go" if cfg.target_return_scales != (1.0,) else ""
+        say(f"selection: finalist iteration {row['iteration']}{at}: collision rate "
+            f"{row['final']['collision_rate']:.3f} on {cfg.finalist_scenarios} more scenarios, "
+            f"{both['collision_rate']:.3f} on all {cfg.scenarios + cfg.finalist_scenarios}")
         save()
     return best_iteration([pooled(r, cfg.scenarios) for r in finalists])

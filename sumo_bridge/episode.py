@@ -31,17 +31,6 @@ def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.nd
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
 
-def stacked_states(observations: tuple[Observation, ...]) -> np.ndarray:
-    """(T, n, 6) states of many observations at once: far cheaper than stacking `o.state` one by one."""
-    x = np.array([o.x for o in observations], dtype=float)
-    y = np.array([o.y for o in observations], dtype=float)
-    speed = np.array([o.speed for o in observations], dtype=float)
-    angle = np.radians(np.array([o.angle for o in observations], dtype=float))
-    dest = np.broadcast_to(np.array(observations[0].dest, dtype=float), x.shape + (2,))
-    heading = np.arctan2(np.cos(angle), np.sin(angle))
-    return np.concatenate([np.stack([x, y, speed, heading], axis=-1), dest], axis=-1)
-
-
 def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario) -> EpisodeRecord:
     """Play the scenario to its end (all left, a collision if the env ends there, or the time limit)."""
     obs = env.reset(scenario, drive=controller.drives)

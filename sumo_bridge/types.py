@@ -47,10 +47,7 @@ class Observation:
         return self._arrays[name]
 
     def _make_state(self) -> np.ndarray:
-        a = np.radians(np.asarray(self.angle, dtype=float))
-        heading = np.arctan2(np.cos(a), np.sin(a))
-        return np.column_stack([self.x, self.y, self.speed, heading,
-                                np.asarray(self.dest, dtype=float).reshape(-1, 2)])
+        return stacked_states((self,))[0]
 
     @property
     def state(self) -> np.ndarray:
@@ -75,6 +72,18 @@ class Observation:
     def angle_deg(self) -> np.ndarray:
         """(n,) SUMO's angle, degrees clockwise from north."""
         return self._cached("angle", lambda: np.array(self.angle, dtype=float))
+
+
+def stacked_states(observations: tuple[Observation, ...] | list[Observation]) -> np.ndarray:
+    """States of many observations of n vehicles at once (an episode's, or one per episode of a batch),
+    (T, n, 6) per STATE_COLUMNS: far cheaper than stacking `o.state` one by one."""
+    x = np.array([o.x for o in observations], dtype=float)
+    y = np.array([o.y for o in observations], dtype=float)
+    speed = np.array([o.speed for o in observations], dtype=float)
+    angle = np.radians(np.array([o.angle for o in observations], dtype=float))
+    dest = np.array([o.dest for o in observations], dtype=float).reshape(x.shape + (2,))
+    heading = np.arctan2(np.cos(angle), np.sin(angle))
+    return np.concatenate([np.stack([x, y, speed, heading], axis=-1), dest], axis=-1)
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """`intersect generate`: determinism, resuming, refusing a foreign config, config errors."""
 from __future__ import annotations
 
+import json
 import signal
 import time
 from pathlib import Path
@@ -55,6 +56,19 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(tmp_path, config):
                       "--workers", "1", "--no-progress")
     assert again.returncode == 0, again.stderr
     assert files(cut) == files(whole)
+
+
+def test_a_dataset_whose_record_still_holds_selection_settings_is_accepted(tmp_path, config):
+    out = tmp_path / "data"
+    assert intersect("generate", "--config", str(config), "--episodes", "6", "--out", str(out),
+                     "--no-progress").returncode == 0
+    lock = out / "run.json"
+    record = json.loads(lock.read_text())
+    assert "selection" not in record["config"]  # how a model is chosen is not what a dataset is
+    record["config"]["selection"] = {"scenarios": 0, "seed": 0}  # as datasets made before recorded it
+    lock.write_text(json.dumps(record))
+    done = intersect("generate", "--config", str(config), "--episodes", "6", "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
 
 
 def test_a_dataset_from_another_config_is_refused_and_left_alone(tmp_path, config):

@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 from dt.train import load_model
 from experiments.config import load_experiment
 from experiments.generate import generate
-from experiments.selection import SelectionConfig, best_iteration, pooled
+from experiments.selection import SelectionConfig, best_iteration, default_target_return, pooled, scale_of
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from tests.cli import intersect
@@ -184,3 +184,49 @@ def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_mod
     again = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
                       "--no-progress", "--workers", "1")
     assert again.returncode == 0 and "selection:" in again.stdout and "finalist iteration" not in again.stdout
+
+
+def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_model(selected, tmp_path):
+    folder, _, original, _ = selected
+    run = tmp_path / "run"
+    shutil.copytree(original, run)
+    first = {r["iteration"]: r for r in json.loads((run / "selection.json").read_text())["rows"]}
+    n, default = len(first), default_target_return(run / "iterations" / "01")
+    base = CONFIG.replace("iterations: 3", f"iterations: {n}")
+    half = tmp_path / "half.yaml"
+    half.write_text(base + "  target_return_scales: [0.5]\n")
+    done = intersect("train", "--config", str(half), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "2")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("at 0.5 x the default return-to-go: collision rate") == n
+    record = json.loads((run / "selection.json").read_text())
+    assert record["target_return_scale"] == 0.5 and record["target_return"] == pytest.approx(0.5 * default)
+    _, norm, _ = load_model(run)
+    assert norm.target_return == pytest.approx(0.5 * default)
+    # a row at 0.5 is what `intersect simulate` measures with that initial return-to-go
+    row = next(r for r in record["rows"] if r["iteration"] == 2 and scale_of(r) == 0.5)
+    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"), "--stream",
+                     "validation", "--scenarios", "4", "--batch", "2", "--workers", "1", "--no-progress",
+                     "--target-return", str(0.5 * default), "--out", str(tmp_path / "eval"))
+    assert done.returncode == 0, done.stderr
+    episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
+    assert episodes["collision"].mean() == pytest.approx(row["collision_rate"])
+    assert episodes["length_s"].mean() == pytest.approx(row["mean_length_s"])
+    # both scales: every pair was measured already, and the choice is the best of all of them
+    both = tmp_path / "both.yaml"
+    both.write_text(base + "  target_return_scales: [0.5, 1.0]\n")
+    done = intersect("train", "--config", str(both), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode == 0 and "selection: iteration" not in done.stdout, done.stderr
+    record = json.loads((run / "selection.json").read_text())
+    pairs = sorted((r["iteration"], scale_of(r)) for r in record["rows"])
+    assert pairs == [(i, x) for i in range(1, n + 1) for x in (0.5, 1.0)]
+    at_default = [r for r in record["rows"] if scale_of(r) == 1.0]
+    assert all(r["collision_rate"] == first[r["iteration"]]["collision_rate"] for r in at_default)
+    best = best_iteration(record["rows"])
+    assert (record["selected"], record["target_return_scale"]) == (best["iteration"], scale_of(best))
+    _, norm, _ = load_model(run)
+    assert norm.target_return == pytest.approx(scale_of(best) * default)
+    for bad in ((), (0.0,), (1.0, 1.0)):
+        with pytest.raises(ConfigError, match="selection.target_return_scales"):
+            SelectionConfig(scenarios=4, target_return_scales=bad)

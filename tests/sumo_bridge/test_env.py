@@ -52,13 +52,24 @@ def test_gymnasium_env_passes_the_checker_and_plays_an_episode():
     env.close()
 
 
-def test_stacked_states_equal_each_observations_state(make_env):
-    from sumo_bridge.episode import stacked_states
+def test_stacked_states_follow_the_state_definition_across_episodes(make_env):
     from sumo_bridge.scenarios import ScenarioConfig, make_scenario
+    from sumo_bridge.types import stacked_states
 
     env = make_env()
-    rec = run_episode(env, Uncoordinated(), make_scenario("four_way", ScenarioConfig(), "test", 0, 2))
-    assert np.array_equal(stacked_states(rec.observations), np.stack([o.state for o in rec.observations]))
+    records = [run_episode(env, Uncoordinated(), make_scenario("four_way", ScenarioConfig(), "test", 0, i))
+               for i in (2, 3)]
+    # a batch of observations from two episodes (other destinations), as a batched policy sees them
+    batch = [o for pair in zip(records[0].observations[::7], records[1].observations[::7]) for o in pair]
+    states = stacked_states(batch)
+    assert states.shape == (len(batch), 5, 6)
+    for o, s in zip(batch, states):
+        assert np.array_equal(s[:, :3], np.column_stack([o.x, o.y, o.speed]))
+        assert np.array_equal(s[:, 4:], np.array(o.dest))
+        heading = np.radians(90.0 - np.array(o.angle))  # SUMO: clockwise from north; ours: anti-clockwise from east
+        assert np.allclose(np.cos(s[:, 3]), np.cos(heading)) and np.allclose(np.sin(s[:, 3]), np.sin(heading))
+        assert np.array_equal(s, o.state)
+    assert not np.array_equal(states[0, :, 4:], states[1, :, 4:])
 
 
 def test_continuous_flow_keeps_the_area_under_its_cap_and_spaces_each_arm(make_env):
