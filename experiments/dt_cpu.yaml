@@ -1,4 +1,4 @@
-# The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 22-24 minutes.
+# The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 20-25 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
 # Measured (300 test scenarios, README): collision rate 0.090, 0.107, 0.043, 0.083 (train seeds 0-3) for
 # the model and return-to-go chosen by `selection:` (0.117, 0.093, 0.057, 0.110 choosing the model alone);
