@@ -135,13 +135,18 @@ def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tupl
     return spec.name, digest, spec.count
 
 
+DATA_SECTIONS = ("aim", "dataset", "env", "scenario")
+"""The config sections a dataset is made from (not how it is learnt from, chosen among or evaluated)."""
+
+
 def _lock(cfg_data: dict, out: Path) -> None:
     """Record the config a dataset folder is being made from; refuse a folder made from another."""
     lock = out / "run.json"
     cfg_data = json.loads(json.dumps(cfg_data))  # as it reads back: lists, not tuples
     if lock.is_file():
         previous = json.loads(lock.read_text())
-        previous.get("config", {}).pop("selection", None)  # recorded until it was left out (below)
+        # earlier versions recorded other sections too (selection): only the data's are compared
+        previous["config"] = {k: v for k, v in previous.get("config", {}).items() if k in DATA_SECTIONS}
         if previous != cfg_data:
             differ = sorted(k for k in set(previous) | set(cfg_data) if previous.get(k) != cfg_data.get(k))
             raise DatasetError(f"{out} holds a dataset made from a different config (differs in: "
@@ -156,15 +161,10 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     """Make (or finish) the dataset in `out`; returns its manifest."""
     n_free, n_col = episode_counts(cfg, episodes)
     cfg = replace(cfg, dataset=replace(cfg.dataset, out_dir=str(out)))
-    run = {"config": resolved(cfg), "episodes": {"aim": n_free, "uncoordinated": n_col},
+    full = resolved(cfg)
+    run = {"config": {k: full[k] for k in DATA_SECTIONS}, "episodes": {"aim": n_free, "uncoordinated": n_col},
            "format_version": FORMAT_VERSION}
     run["config"]["dataset"].pop("out_dir")  # where it lives, and the file's name, are not what it is
-    run["config"].pop("name")
-    run["config"].pop("model")  # how a dataset will be learnt from is not part of it either
-    run["config"].pop("train")
-    run["config"].pop("dagger")
-    run["config"].pop("selection")
-    run["config"].pop("evaluate")
     try:
         _lock(run, out)
     except OSError as exc:
