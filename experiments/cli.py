@@ -13,7 +13,7 @@ import pandas as pd
 from experiments.config import check_runnable, load_experiment
 from experiments.generate import generate
 from experiments.registry import BASELINES, CONTROLLERS, make_controller
-from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
+from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
 from experiments.tables import format_table, summary_table
 from networks import NETWORKS
 from sumo_bridge.env import EnvConfig
@@ -139,10 +139,11 @@ def cmd_baselines(args: argparse.Namespace) -> None:
     out = prepare_out_dir(args.out)
     workers = args.workers or default_workers()
     frames = []
-    for network in NETWORKS:
-        for controller in BASELINES:
-            episodes, _ = simulate(_job(args, network, controller), workers, progress=not args.no_progress)
-            frames.append(episodes)
+    with worker_pool(workers) as pool:
+        for network in NETWORKS:
+            for controller in BASELINES:
+                job = _job(args, network, controller)
+                frames.append(simulate(job, workers, progress=not args.no_progress, pool=pool)[0])
     episodes = pd.concat(frames, ignore_index=True)
     table = summary_table(episodes)
     write_csv_atomic(episodes, out / "episodes.csv")

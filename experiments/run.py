@@ -22,6 +22,7 @@ import hashlib
 import json
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -30,7 +31,7 @@ import yaml
 
 from dt.dataset import write_json_atomic
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
-from experiments.simulate import SimulateJob, default_workers, simulate, write_csv_atomic
+from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
 
 
 def config_hash(obj) -> str:
@@ -131,7 +132,7 @@ class Runner:
                   f"{time.perf_counter() - start:.1f} s")
         return folder
 
-    def evaluate(self, ev: Evaluation) -> pd.DataFrame:
+    def evaluate(self, ev: Evaluation, pool: ProcessPoolExecutor | None = None) -> pd.DataFrame:
         path = self.out / "episodes" / f"{ev.name}.csv"
         job_fields = {k: v for k, v in dataclasses.asdict(ev.job).items() if k != "model_path"}
         key = config_hash({"job": job_fields,
@@ -140,7 +141,7 @@ class Runner:
         if not self._done(stage, key, path):
             path.parent.mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
-            episodes, _ = simulate(ev.job, self.workers, progress=self.progress)
+            episodes, _ = simulate(ev.job, self.workers, progress=self.progress, pool=pool)
             write_csv_atomic(episodes, path)
             self._record(stage, key)
             self.say(f"{stage}: {len(episodes)} episodes in {time.perf_counter() - start:.1f} s")
@@ -230,7 +231,8 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
     ev = cfg.evaluate
     shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if "I" in ev.tables else ())])
     models = {share: runner.train_model(share, dataset) for share in shares}
-    frames = {e.name: runner.evaluate(e) for e in evaluations(cfg, runner, models)}
+    with worker_pool(runner.workers) as pool:  # the evaluations share worker processes
+        frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, runner, models)}
     report.write(cfg, out, frames, models[ev.model_share], runner)
     runner.say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
     return out

@@ -30,15 +30,21 @@ ones (and the finalists not measured yet).
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import pandas as pd
+
 from dt.dataset import write_json_atomic
 from dt.train import copy_model
-from experiments.simulate import SimulateJob, simulate
+from experiments.simulate import SimulateJob, simulate, worker_pool
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig
+
+Drive = Callable[[SimulateJob], pd.DataFrame]
+"""Runs a job's rollouts, returns its episodes table."""
 
 
 @dataclass(frozen=True)
@@ -110,11 +116,11 @@ def default_target_return(folder: Path) -> float:
 
 
 def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig,
-           scenario: ScenarioConfig, workers: int, progress: bool) -> dict:
+           scenario: ScenarioConfig, run: Drive) -> dict:
     target = None if scale == 1.0 else scale * default_target_return(folder)
     job = SimulateJob(controller="dt", scenarios=scenarios, seed=seed, stream="validation", env=env,
                       scenario=scenario, model_path=str(folder), batch=cfg.batch, target_return=target)
-    episodes, _ = simulate(job, workers, progress=progress)
+    episodes = run(job)
     return {"collision_rate": float(episodes["collision"].mean()), "mean_length_s": float(episodes["length_s"].mean())}
 
 
@@ -128,13 +134,32 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
     record = json.loads(path.read_text()) if path.is_file() else {}
     kept = record.get("rows", []) if record.get("setting") == setting else []
     rows = {(r["iteration"], scale_of(r)): r for r in kept}
-    scales, several = cfg.target_return_scales, cfg.target_return_scales != (1.0,)
+    several = cfg.target_return_scales != (1.0,)
 
     def save(**chosen) -> dict:
         record = {"setting": setting, "rows": [rows[k] for k in sorted(rows)], **chosen}
         write_json_atomic(record, path)
         return record
 
+    with worker_pool(workers) as pool:  # the candidates' rollouts share worker processes
+        def run(job: SimulateJob) -> pd.DataFrame:
+            return simulate(job, workers, progress=progress, pool=pool)[0]
+
+        best = _rounds(out, iterations, rows, save, cfg, env, scenario, run, say)
+    folder = out / "iterations" / f"{best['iteration']:02d}"
+    scale = scale_of(best)
+    target = scale * default_target_return(folder)
+    copy_model(folder, out / "selected", target_return=None if scale == 1.0 else target)
+    record = save(selected=best["iteration"], target_return_scale=scale, target_return=target)
+    at = f" with a return-to-go of {target:.1f} ({scale:g} x its default)" if several else ""
+    say(f"selection: the model of iteration {best['iteration']}{at} is the run's model ({out / 'selected'})")
+    return record
+
+
+def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, env: EnvConfig,
+            scenario: ScenarioConfig, run: Drive, say) -> dict:
+    """Drive every (iteration, scale) pair not in `rows` yet, then the finalists; returns the best row."""
+    scales, several = cfg.target_return_scales, cfg.target_return_scales != (1.0,)
     for it in range(1, iterations + 1):
         folder = out / "iterations" / f"{it:02d}"
         if all((it, x) in rows for x in scales):
@@ -146,7 +171,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
             if (it, x) in rows:
                 continue
             row = {"iteration": it, **({"target_return_scale": x} if x != 1.0 else {}),
-                   **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, workers, progress)}
+                   **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, run)}
             rows[it, x] = row
             at = f" at {x:g} x the default return-to-go" if several else ""
             say(f"selection: iteration {it}/{iterations}{at}: collision rate {row['collision_rate']:.3f}, "
@@ -154,21 +179,12 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
             save()
     measured = [rows[it, x] for it in range(1, iterations + 1) for x in scales]
     if cfg.finalists:
-        best = _final_round(out, measured, save, cfg, env, scenario, workers, progress, say)
-    else:
-        best = best_iteration(measured)
-    folder = out / "iterations" / f"{best['iteration']:02d}"
-    scale = scale_of(best)
-    target = scale * default_target_return(folder)
-    copy_model(folder, out / "selected", target_return=None if scale == 1.0 else target)
-    record = save(selected=best["iteration"], target_return_scale=scale, target_return=target)
-    at = f" with a return-to-go of {target:.1f} ({scale:g} x its default)" if several else ""
-    say(f"selection: the model of iteration {best['iteration']}{at} is the run's model ({out / 'selected'})")
-    return record
+        return _final_round(out, measured, save, cfg, env, scenario, run, say)
+    return best_iteration(measured)
 
 
 def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, env: EnvConfig,
-                 scenario: ScenarioConfig, workers: int, progress: bool, say) -> dict:
+                 scenario: ScenarioConfig, run: Drive, say) -> dict:
     """Drive the best `cfg.finalists` of the first round on `cfg.finalist_scenarios` more scenarios;
     returns the finalists' best row over both rounds."""
     finalists = sorted(measured, key=rank)[:cfg.finalists]
@@ -177,8 +193,7 @@ def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, en
             continue
         folder, scale = out / "iterations" / f"{row['iteration']:02d}", scale_of(row)
         row["final"] = {"scenarios": cfg.finalist_scenarios,
-                        **_drive(folder, scale, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, workers,
-                                 progress)}
+                        **_drive(folder, scale, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, run)}
         both = pooled(row, cfg.scenarios)
         at = f" at {scale:g} x the default return-to-go" if cfg.target_return_scales != (1.0,) else ""
         say(f"selection: finalist iteration {row['iteration']}{at}: collision rate "

@@ -9,8 +9,10 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,33 +154,61 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
-def simulate(job: SimulateJob, workers: int = 1, progress: bool = True) -> tuple[pd.DataFrame, pd.DataFrame | None]:
-    """Episodes table (one row per scenario) and, if asked, the trajectories table."""
+@contextmanager
+def worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
+    """Worker processes for several `simulate` calls (None for one worker: the calls run here). Each
+    keeps its imports, SUMO session and controllers from one call to the next, so a series of short
+    calls (selection's candidates, an experiment's evaluations) starts them once instead of per call."""
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    if workers == 1:
+        yield None
+        return
+    with _spawned(workers) as pool:
+        yield pool
+
+
+def _spawned(workers: int) -> ProcessPoolExecutor:
+    ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+
+
+def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
+             pool: ProcessPoolExecutor | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    """Episodes table (one row per scenario) and, if asked, the trajectories table. With `pool` (from
+    `worker_pool(workers)`) the scenarios run in its processes instead of ones started for this call."""
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
     chunks = _chunks(job, workers)
     bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}", disable=not progress,
                leave=False)
     results: list[tuple[dict, list[tuple]]] = []
-    if workers == 1:
+    if pool is not None:
+        results = _run_on(pool, job, chunks, bar)
+    elif workers == 1:
         for chunk in chunks:
             results.extend(run_chunk(job, chunk))
             bar.update(len(chunk))
     else:
-        ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
-        try:
-            with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=ctx) as pool:
-                for part in pool.map(run_chunk, [job] * len(chunks), chunks):
-                    results.extend(part)
-                    bar.update(len(part))
-        except BrokenProcessPool as exc:
-            raise SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why") from exc
+        with _spawned(min(workers, len(chunks))) as own:
+            results = _run_on(own, job, chunks, bar)
     bar.close()
     episodes = pd.DataFrame([r for r, _ in results], columns=list(EPISODE_COLUMNS))
     trajectories = None
     if job.trajectories:
         trajectories = pd.DataFrame([row for _, t in results for row in t], columns=list(TRAJECTORY_COLUMNS))
     return episodes, trajectories
+
+
+def _run_on(pool: ProcessPoolExecutor, job: SimulateJob, chunks: list[list[int]], bar: tqdm) -> list:
+    results: list[tuple[dict, list[tuple]]] = []
+    try:
+        for part in pool.map(run_chunk, [job] * len(chunks), chunks):
+            results.extend(part)
+            bar.update(len(part))
+    except BrokenProcessPool as exc:
+        raise SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why") from exc
+    return results
 
 
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> None:
