@@ -1,8 +1,8 @@
 # The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 20-25 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.090, 0.107, 0.043, 0.083 (train seeds 0-3) for
-# the model and return-to-go chosen by `selection:` (0.117, 0.093, 0.057, 0.110 choosing the model alone);
-# 0.117, 0.267, 0.320, 0.260 for the same runs' last weights.
+# Measured (300 test scenarios, README): collision rate 0.037, 0.077, 0.050, 0.083 (train seeds 0-3) for
+# the model and return-to-go chosen by `selection:` (0.090, 0.107, 0.043, 0.083 with two returns-to-go,
+# 0.117, 0.093, 0.057, 0.110 choosing the model alone); 0.117, 0.267, 0.320, 0.260 for the runs' last weights.
 env:
   network: four_way
 scenario:
@@ -32,9 +32,9 @@ train:
   seed: 0
 selection:
   scenarios: 100          # each of the 40 models drives 100 validation scenarios at each return-to-go,
-  target_return_scales: [0.85, 1.0]   # 0.85 x and 1 x the mean training return (the paper's),
+  target_return_scales: [0.7, 0.775, 0.85, 0.925, 1.0]   # multiples of the mean training return (1: the paper's),
   seed: 0
-  finalists: 8            # the best 8 of the 80 pairs 400 more; the safest over all 500 is the model
+  finalists: 8            # the best 8 of the 200 pairs 400 more; the safest over all 500 is the model
   finalist_scenarios: 400
 evaluate:
   collision_shares: [0.10]   # this dataset holds 10 % collision episodes: Table I has one row
