@@ -115,6 +115,15 @@ def default_target_return(folder: Path) -> float:
     return float(json.loads((folder / "model.json").read_text())["normaliser"]["target_return"])
 
 
+def _several(cfg: SelectionConfig) -> bool:
+    return cfg.target_return_scales != (1.0,)
+
+
+def _at(cfg: SelectionConfig, scale: float) -> str:
+    """How a progress line names a candidate's return-to-go (nothing when there is one)."""
+    return f" at {scale:g} x the default return-to-go" if _several(cfg) else ""
+
+
 def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig,
            scenario: ScenarioConfig, run: Drive) -> dict:
     target = None if scale == 1.0 else scale * default_target_return(folder)
@@ -134,7 +143,6 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
     record = json.loads(path.read_text()) if path.is_file() else {}
     kept = record.get("rows", []) if record.get("setting") == setting else []
     rows = {(r["iteration"], scale_of(r)): r for r in kept}
-    several = cfg.target_return_scales != (1.0,)
 
     def save(**chosen) -> dict:
         record = {"setting": setting, "rows": [rows[k] for k in sorted(rows)], **chosen}
@@ -151,7 +159,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
     target = scale * default_target_return(folder)
     copy_model(folder, out / "selected", target_return=None if scale == 1.0 else target)
     record = save(selected=best["iteration"], target_return_scale=scale, target_return=target)
-    at = f" with a return-to-go of {target:.1f} ({scale:g} x its default)" if several else ""
+    at = f" with a return-to-go of {target:.1f} ({scale:g} x its default)" if _several(cfg) else ""
     say(f"selection: the model of iteration {best['iteration']}{at} is the run's model ({out / 'selected'})")
     return record
 
@@ -159,7 +167,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
 def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, env: EnvConfig,
             scenario: ScenarioConfig, run: Drive, say) -> dict:
     """Drive every (iteration, scale) pair not in `rows` yet, then the finalists; returns the best row."""
-    scales, several = cfg.target_return_scales, cfg.target_return_scales != (1.0,)
+    scales = cfg.target_return_scales
     for it in range(1, iterations + 1):
         folder = out / "iterations" / f"{it:02d}"
         if all((it, x) in rows for x in scales):
@@ -173,9 +181,9 @@ def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, 
             row = {"iteration": it, **({"target_return_scale": x} if x != 1.0 else {}),
                    **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, run)}
             rows[it, x] = row
-            at = f" at {x:g} x the default return-to-go" if several else ""
-            say(f"selection: iteration {it}/{iterations}{at}: collision rate {row['collision_rate']:.3f}, "
-                f"mean length {row['mean_length_s']:.2f} s on {cfg.scenarios} validation scenarios")
+            say(f"selection: iteration {it}/{iterations}{_at(cfg, x)}: collision rate "
+                f"{row['collision_rate']:.3f}, mean length {row['mean_length_s']:.2f} s on "
+                f"{cfg.scenarios} validation scenarios")
             save()
     measured = [rows[it, x] for it in range(1, iterations + 1) for x in scales]
     if cfg.finalists:
@@ -195,8 +203,7 @@ def _final_round(out: Path, measured: list[dict], save, cfg: SelectionConfig, en
         row["final"] = {"scenarios": cfg.finalist_scenarios,
                         **_drive(folder, scale, cfg.finalist_scenarios, cfg.seed + 1, cfg, env, scenario, run)}
         both = pooled(row, cfg.scenarios)
-        at = f" at {scale:g} x the default return-to-go" if cfg.target_return_scales != (1.0,) else ""
-        say(f"selection: finalist iteration {row['iteration']}{at}: collision rate "
+        say(f"selection: finalist iteration {row['iteration']}{_at(cfg, scale)}: collision rate "
             f"{row['final']['collision_rate']:.3f} on {cfg.finalist_scenarios} more scenarios, "
             f"{both['collision_rate']:.3f} on all {cfg.scenarios + cfg.finalist_scenarios}")
         save()
