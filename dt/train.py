@@ -304,8 +304,8 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     autocast = autocast_for(device, cfg.precision)
     steps = window_steps(model_cfg, cfg)
     total = cfg.iterations * cfg.steps_per_iteration
-    bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step", disable=not progress,
-               desc="train")
+    bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step",
+               disable=None if progress else True, desc="train")
     model.train()
     for iteration in range(start_iteration, cfg.iterations):
         for _ in range(cfg.steps_per_iteration):
@@ -319,6 +319,9 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
         if keep_iterations:
             copy_model(ck, out / "iterations" / f"{iteration + 1:02d}")
         write_losses(out, losses)
+        if progress and bar.disable:  # no terminal for the bar: a line per iteration instead
+            recent = np.mean([row[2] for row in losses[-cfg.steps_per_iteration:]])
+            print(f"train: iteration {iteration + 1}/{cfg.iterations}, mean loss {recent:.4f}", flush=True)
     bar.close()
     plot_losses(out, losses)
     return info
@@ -357,7 +360,7 @@ def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainCon
     autocast = autocast_for(device, cfg.precision)
     iteration = max((i for _, i, _, _ in losses), default=-1) + 1
     model.train()
-    for _ in tqdm(range(steps), unit="step", disable=not progress, desc="fine-tune"):
+    for _ in tqdm(range(steps), unit="step", disable=None if progress else True, desc="fine-tune"):
         loss = train_step(model, opt, sample(rng), norm, device, cfg, autocast)
         losses.append((len(losses) + 1, iteration, loss, learning_rate))
     info = {**info, **info_update}

@@ -173,7 +173,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     done = {s.name: verify_shard(out / s.name) for s in specs if _complete(out / s.name)}
     todo = [s for s in specs if s.name not in done]
     bar = tqdm(total=n_free + n_col, initial=sum(s.count for s in specs if s.name in done), unit="ep",
-               desc=f"generate {out.name}", disable=not progress, smoothing=0.1)
+               desc=f"generate {out.name}", disable=None if progress else True, smoothing=0.1)
     if workers <= 1:
         for spec in todo:
             name, digest, count = _make_and_write(cfg, spec, str(out))

@@ -180,8 +180,9 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
     chunks = _chunks(job, workers)
-    bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}", disable=not progress,
-               leave=False)
+    # disable=None: a bar on a terminal only; written to a log it would be thousands of redraws
+    bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}",
+               disable=None if progress else True, leave=False)
     results: list[tuple[dict, list[tuple]]] = []
     if pool is not None:
         results = _run_on(pool, job, chunks, bar)

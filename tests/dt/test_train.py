@@ -66,6 +66,17 @@ def test_train_writes_a_loadable_checkpoint_and_a_loss_curve(setup, tmp_path):
     assert not list(out.rglob("*.pt")) and not list(out.rglob("*.pkl"))
 
 
+def test_without_a_terminal_progress_is_a_line_per_iteration_not_bar_redraws(setup, tmp_path):
+    cfg, data = setup
+    done = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(tmp_path / "run"))
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stdout.splitlines() if line.startswith("train: iteration")]
+    assert [line.split(",")[0] for line in lines] == [f"train: iteration {i}/3" for i in (1, 2, 3)]
+    losses = [float(line.rsplit(" ", 1)[1]) for line in lines]
+    assert all(loss > 0 for loss in losses)
+    assert "\r" not in done.stdout + done.stderr
+
+
 def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
     cfg, data = setup
     whole, cut = tmp_path / "whole", tmp_path / "cut"
