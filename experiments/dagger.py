@@ -216,7 +216,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
                       scenario: ScenarioConfig, aim: AimConfig, data_dir: Path, out: Path, resolved_config: dict,
                       workers: int = 1, progress: bool = True, collision_episodes: int | None = None,
                       say=lambda text: print(text, flush=True),
-                      selection: SelectionConfig = SelectionConfig()) -> dict:
+                      selection: SelectionConfig = SelectionConfig(), tell=None) -> dict:
     """Offline training (resumed if begun), then either the choice of the model among its iterations
     (`selection`) or the DAgger rounds not yet done; returns the model info."""
     if selection.scenarios and dagger.rounds:
@@ -225,7 +225,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     info = train(model_cfg, train_cfg, data_dir, out, resolved_config, progress, collision_episodes,
                  keep_iterations=selection.scenarios > 0)
     if selection.scenarios:
-        record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say)
+        record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say, tell)
         return {**info, "selected_iteration": record["selected"]}
     shutil.rmtree(out / "selected", ignore_errors=True)  # chosen when selection was on: not the model now
     if dagger.rounds == 0:

@@ -73,7 +73,12 @@ class Runner:
         write_json_atomic(self.stages, self.stages_file)
 
     def say(self, text: str) -> None:
+        """A line for the terminal and for the summary's account of this run."""
         self.log.append(text)
+        self.tell(text)
+
+    def tell(self, text: str) -> None:
+        """A line for the terminal only (each of selection's candidates: selection.json keeps them)."""
         if self.progress:
             print(text, flush=True)
 
@@ -126,7 +131,7 @@ class Runner:
         train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
                           {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
                           workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
-                          say=self.say, selection=c.selection)
+                          say=self.say, selection=c.selection, tell=self.tell)
         self._record(stage, key)
         self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")

@@ -134,10 +134,12 @@ def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: Selection
 
 
 def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfig, scenario: ScenarioConfig,
-                 workers: int = 1, progress: bool = True, say=lambda text: print(text, flush=True)) -> dict:
+                 workers: int = 1, progress: bool = True, say=lambda text: print(text, flush=True),
+                 tell=None) -> dict:
     """Measure the iterations of run `out` not yet measured (and the finalists, with `cfg.finalists`),
     put the best one in `out/selected/` and return the selection record (the setting, one row per
-    iteration, the one chosen)."""
+    iteration, the one chosen). Each candidate's line goes to `tell` (default: `say`), the finalists'
+    and the choice to `say`."""
     setting = json.loads(json.dumps({"selection": cfg.first_round(), "env": asdict(env), "scenario": asdict(scenario)}))
     path = out / "selection.json"
     record = json.loads(path.read_text()) if path.is_file() else {}
@@ -153,7 +155,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
         def run(job: SimulateJob) -> pd.DataFrame:
             return simulate(job, workers, progress=progress, pool=pool)[0]
 
-        best = _rounds(out, iterations, rows, save, cfg, env, scenario, run, say)
+        best = _rounds(out, iterations, rows, save, cfg, env, scenario, run, say, tell or say)
     folder = out / "iterations" / f"{best['iteration']:02d}"
     scale = scale_of(best)
     target = scale * default_target_return(folder)
@@ -165,7 +167,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
 
 
 def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, env: EnvConfig,
-            scenario: ScenarioConfig, run: Drive, say) -> dict:
+            scenario: ScenarioConfig, run: Drive, say, tell) -> dict:
     """Drive every (iteration, scale) pair not in `rows` yet, then the finalists; returns the best row."""
     scales = cfg.target_return_scales
     for it in range(1, iterations + 1):
@@ -181,7 +183,7 @@ def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, 
             row = {"iteration": it, **({"target_return_scale": x} if x != 1.0 else {}),
                    **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, run)}
             rows[it, x] = row
-            say(f"selection: iteration {it}/{iterations}{_at(cfg, x)}: collision rate "
+            tell(f"selection: iteration {it}/{iterations}{_at(cfg, x)}: collision rate "
                 f"{row['collision_rate']:.3f}, mean length {row['mean_length_s']:.2f} s on "
                 f"{cfg.scenarios} validation scenarios")
             save()

@@ -61,6 +61,8 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
     assert all(f"## Table {t}:" in summary for t in cfg.evaluate.tables)
     assert (out / "model" / "checkpoint" / "model.safetensors").is_file()
     assert (out / "model" / "selected" / "model.json").is_file() == (cfg.selection.scenarios > 0)
+    if cfg.selection.scenarios:  # the choice is in the account of the run, each candidate only on the terminal
+        assert "- selection: the model of iteration" in summary and "selection: iteration" not in summary
     assert (out / "training_loss.png").is_file()
     if "I" in cfg.evaluate.tables:
         t1 = pd.read_csv(out / "table_I.csv")
