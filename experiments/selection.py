@@ -184,8 +184,8 @@ def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, 
                    **_drive(folder, x, cfg.scenarios, cfg.seed, cfg, env, scenario, run)}
             rows[it, x] = row
             tell(f"selection: iteration {it}/{iterations}{_at(cfg, x)}: collision rate "
-                f"{row['collision_rate']:.3f}, mean length {row['mean_length_s']:.2f} s on "
-                f"{cfg.scenarios} validation scenarios")
+                 f"{row['collision_rate']:.3f}, mean length {row['mean_length_s']:.2f} s on "
+                 f"{cfg.scenarios} validation scenarios")
             save()
     measured = [rows[it, x] for it in range(1, iterations + 1) for x in scales]
     if cfg.finalists:
