@@ -1,38 +1,68 @@
 """Collision and stuck counts of a controller on many scenarios of both networks, for several vehicle counts.
 
-Usage: python benchmarks/safety_validation.py --controller aim [--runs 5:2000,3:500,8:500] [--workers 2]
+Usage: python benchmarks/safety_validation.py --controller aim+filter [--runs 5:1000,3:300,8:300,12:300]
+       [--noise 0.02] [--flow 10] [--model RUN] [--check-invariant] [--workers 2]
 
 Prints one line per (network, vehicles): collisions by either check (SUMO's, geometric), stuck
-episodes, the largest executed |acceleration|, mean length and mean delay.
+episodes, the largest executed |acceleration|, mean length and delay and, for a filtered controller,
+its interventions and the vehicle-steps it found no safe action for. `--flow N` adds N continuous-flow
+runs per network (300 s of arrivals, a collision removes its vehicles and the run goes on).
 """
 from __future__ import annotations
 
 import argparse
 import time
 
+from aim.safety import FilterConfig
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.scenarios import ScenarioConfig
+
+
+def report(label: str, ep, seconds: float) -> None:
+    extra = ""
+    if ep["interventions"].notna().any():
+        extra = (f" interventions={ep.interventions.mean():.3f} correction={ep.mean_correction_mps2.mean():.2f}"
+                 f" infeasible_steps={int(ep.filter_infeasible.sum())}")
+    print(f"{label}: collisions={int(ep.collision.sum())} (sumo {int(ep.collision_sumo.sum())}, geometric "
+          f"{int(ep.collision_geometric.sum())}, pairs {int(ep.collisions.sum())}) stuck={int(ep.stuck.sum())} "
+          f"max|a|={ep.max_abs_accel_mps2.max():.4f} mean length={ep.length_s.mean():.2f}s "
+          f"mean delay={ep.mean_delay_s.mean():.2f}s vehicles={int(ep.vehicles_entered.sum())}{extra} "
+          f"[{seconds:.0f}s]", flush=True)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--controller", default="aim")
     p.add_argument("--runs", default="5:2000,3:500,8:500", help="vehicles:scenarios pairs")
+    p.add_argument("--noise", type=float, default=0.0, help="velocity noise u_max")
+    p.add_argument("--flow", type=int, default=0, help="continuous-flow runs per network")
+    p.add_argument("--model", default=None, help="trained model, for dt and dt+filter")
+    p.add_argument("--check-invariant", action="store_true", help="the filter asserts its invariant each step")
+    p.add_argument("--networks", default="four_way,three_way")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    runs = [tuple(int(x) for x in pair.split(":")) for pair in args.runs.split(",")]
-    for network in ("four_way", "three_way"):
+    runs = [tuple(int(x) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
+    fcfg = FilterConfig(check_invariant=args.check_invariant)
+    for network in args.networks.split(","):
+        env = EnvConfig(network=network, speed_noise=args.noise)
         for n, m in runs:
             start = time.perf_counter()
-            job = SimulateJob(controller=args.controller, scenarios=m, env=EnvConfig(network=network),
-                              scenario=ScenarioConfig(n_vehicles=n))
+            job = SimulateJob(controller=args.controller, scenarios=m, env=env, scenario=ScenarioConfig(n_vehicles=n),
+                              model_path=args.model, filter=fcfg, batch=50)
             ep, _ = simulate(job, workers=args.workers, progress=False)
-            print(f"{args.controller} {network} vehicles={n} scenarios={m}: collisions={int(ep.collision.sum())} "
-                  f"(sumo {int(ep.collision_sumo.sum())}, geometric {int(ep.collision_geometric.sum())}) "
-                  f"stuck={int(ep.stuck.sum())} max|a|={ep.max_abs_accel_mps2.max():.4f} "
-                  f"mean length={ep.length_s.mean():.2f}s mean delay={ep.mean_delay_s.mean():.2f}s "
-                  f"[{time.perf_counter() - start:.0f}s]", flush=True)
+            report(f"{args.controller} {network} vehicles={n} noise={args.noise} scenarios={m}", ep,
+                   time.perf_counter() - start)
+        if args.flow:
+            start = time.perf_counter()
+            flow_env = EnvConfig(network=network, speed_noise=args.noise, max_in_area=5, admit_until_s=300.0,
+                                 max_episode_s=420.0, end_on_collision=False, remove_collided=True)
+            job = SimulateJob(controller=args.controller, scenarios=args.flow, env=flow_env,
+                              scenario=ScenarioConfig(flow_s=300.0, flow_rate_vps=0.5), model_path=args.model,
+                              filter=fcfg, batch=args.flow)
+            ep, _ = simulate(job, workers=args.workers, progress=False)
+            report(f"{args.controller} {network} continuous 300 s noise={args.noise} runs={args.flow}", ep,
+                   time.perf_counter() - start)
 
 
 if __name__ == "__main__":

@@ -48,8 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sim = sub.add_parser("simulate", help="run one controller on many scenarios, write episodes.csv")
     sim.add_argument("--network", default="four_way", help=f"one of {', '.join(NETWORKS)}")
-    sim.add_argument("--controller", required=True, help=f"one of {', '.join([*CONTROLLERS, 'dt'])}")
+    sim.add_argument("--controller", required=True,
+                     help=f"one of {', '.join([*CONTROLLERS, 'dt'])}; NAME+filter puts NAME behind the safety filter")
     sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
+    sim.add_argument("--speed-noise", type=float, default=0.0,
+                     help="velocity noise u_max: executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step")
     sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
     sim.add_argument("--model", default=None, help="trained model folder, for --controller dt")
     sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
@@ -101,7 +104,7 @@ def prepare_out_dir(path: Path) -> Path:
 
 def _job(args: argparse.Namespace, network: str, controller: str, trajectories: bool = False,
          net_file: str | None = None, model: str | None = None) -> SimulateJob:
-    env = EnvConfig(network=network)
+    env = EnvConfig(network=network, speed_noise=getattr(args, "speed_noise", 0.0))
     scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
     return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
                        env=env, scenario=scen, trajectories=trajectories, net_path=net_file, model_path=model,

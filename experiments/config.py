@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from aim.manager import EXPERTS, AimConfig
+from aim.safety import FilterConfig
 from experiments.dagger import DaggerConfig
 from experiments.selection import SelectionConfig
 from dt.model import DTConfig
@@ -79,7 +80,12 @@ class EvaluateConfig:
     model_share: float = 0.10
     """The share of the model used in Tables II, III and V (its model is results/<name>/model)."""
     baselines: tuple[str, ...] = ("aim", "optimal", "sumo-priority", "sumo-allway-stop", "sumo-tls")
-    """Measured beside the Decision Transformer in every table."""
+    """Measured beside the Decision Transformer in every table (any controller, `NAME+filter` too)."""
+    dt_controllers: tuple[str, ...] = ("dt", "dt+filter")
+    """The rows of the trained model: 'dt' alone and behind the safety filter."""
+    continuous_remove_collided: bool = True
+    """Table IV: a collision takes its vehicles out and the run goes on (per-vehicle rates); else it ends
+    the run."""
     speed_noise: float = 0.02
     """Table III: u_max of the velocity noise."""
     continuous_s: float = 300.0
@@ -113,11 +119,15 @@ class EvaluateConfig:
             raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
-        from experiments.registry import CONTROLLERS
+        from experiments.registry import CONTROLLERS, known_controller, split_filter
 
         for name in self.baselines:
-            if name not in CONTROLLERS:
-                raise ConfigError(f"baselines: unknown controller '{name}' (known: {', '.join(CONTROLLERS)})")
+            if not known_controller(name) or split_filter(name)[0] == "dt":
+                raise ConfigError(f"baselines: unknown controller '{name}' (known: {', '.join(CONTROLLERS)}, each "
+                                  f"also as NAME+filter)")
+        for name in self.dt_controllers:
+            if name not in ("dt", "dt+filter"):
+                raise ConfigError(f"dt_controllers: unknown '{name}' (known: dt, dt+filter)")
 
 
 @dataclass(frozen=True)
@@ -133,6 +143,7 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def __post_init__(self) -> None:

@@ -1,4 +1,4 @@
-# The main job: every table of the paper on a small budget, end to end on 2 cores.
+# The main job: every table of the paper on a small budget, end to end on 2 cores, the DT alone and behind the safety filter.
 # Data: 4 AIM episodes per entry combination (4,096) plus 20 % collision episodes, a small model
 # (K=10, 2 layers, dim 64) per collision share, every table on 100 scenarios.
 env:

@@ -19,7 +19,22 @@ METRICS = ("episodes", "avg_return", "avg_length_s", "collision_rate", "mean_del
 def metrics_row(frame: pd.DataFrame) -> dict:
     return {"episodes": len(frame), "avg_return": round(frame["return"].mean(), 2),
             "avg_length_s": round(frame["length_s"].mean(), 2), "collision_rate": round(frame["collision"].mean(), 3),
-            "mean_delay_s": round(frame["mean_delay_s"].mean(), 2), "stuck_rate": round(frame["stuck"].mean(), 3)}
+            "mean_delay_s": round(frame["mean_delay_s"].mean(), 2), "stuck_rate": round(frame["stuck"].mean(), 3),
+            **filter_row(frame)}
+
+
+def filter_row(frame: pd.DataFrame) -> dict:
+    """A filtered controller's interventions (share of driving vehicle-steps changed) and mean change;
+    empty for the others."""
+    if "interventions" not in frame or frame["interventions"].isna().all():
+        return {"interventions": float("nan"), "mean_correction_mps2": float("nan")}
+    return {"interventions": round(frame["interventions"].mean(), 3),
+            "mean_correction_mps2": round(frame["mean_correction_mps2"].mean(), 2)}
+
+
+def controllers(cfg: ExperimentConfig) -> list[str]:
+    """Every row of the tables: the trained model's (alone and filtered), then the baselines."""
+    return [*cfg.evaluate.dt_controllers, *cfg.evaluate.baselines]
 
 
 def frame_of(cfg: ExperimentConfig, frames: dict, setting: str, controller: str) -> pd.DataFrame | None:
@@ -32,8 +47,8 @@ def frame_of(cfg: ExperimentConfig, frames: dict, setting: str, controller: str)
 def table_i(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     from experiments.run import evaluation_name
 
-    rows = [{"controller": "dt", "collision_share": s, **metrics_row(frames[evaluation_name("test", "dt", s)])}
-            for s in cfg.evaluate.collision_shares]
+    rows = [{"controller": dt, "collision_share": s, **metrics_row(frames[evaluation_name("test", dt, s)])}
+            for s in cfg.evaluate.collision_shares for dt in cfg.evaluate.dt_controllers]
     rows += [{"controller": c, "collision_share": float("nan"), **metrics_row(frame_of(cfg, frames, "test", c))}
              for c in cfg.evaluate.baselines]
     return pd.DataFrame(rows)
@@ -41,7 +56,7 @@ def table_i(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
 
 def table_ii_scenarios(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     """Per scenario of the training distribution: length, return and collision of every controller."""
-    parts = {c: frame_of(cfg, frames, "train", c) for c in ["dt", *cfg.evaluate.baselines]}
+    parts = {c: frame_of(cfg, frames, "train", c) for c in controllers(cfg)}
     out = None
     for name, f in parts.items():
         f = f[["scenario", "length_s", "return", "collision"]].rename(
@@ -60,10 +75,10 @@ def table_ii(cfg: ExperimentConfig, per_scenario: pd.DataFrame) -> pd.DataFrame:
     groups = {"DT faster than AIM": ~crashed & (s["dt_length_s"] < s["aim_length_s"]),
               "DT not faster than AIM": ~crashed & (s["dt_length_s"] >= s["aim_length_s"]),
               "DT collides": crashed, "all scenarios": pd.Series(True, index=s.index)}
-    controllers = ["dt", *cfg.evaluate.baselines]
+    every = controllers(cfg)
     rows = []
     for group, sel in groups.items():
-        for c in controllers if group == "all scenarios" else [c for c in ("dt", "aim", "optimal") if c in controllers]:
+        for c in every if group == "all scenarios" else [c for c in ("dt", "dt+filter", "aim", "optimal") if c in every]:
             g = s[sel]
             rows.append({"group": group, "controller": c, "scenarios": int(sel.sum()),
                          "length_mean_s": round(g[f"{c}_length_s"].mean(), 2),
@@ -77,7 +92,7 @@ def table_ii(cfg: ExperimentConfig, per_scenario: pd.DataFrame) -> pd.DataFrame:
 def table_iii(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     ev = cfg.evaluate
     rows = []
-    for c in ["dt", *ev.baselines]:
+    for c in controllers(cfg):
         for setting, noise in (("test", 0.0), ("noise", ev.speed_noise)):
             f = frame_of(cfg, frames, setting, c)
             if f is not None:
@@ -88,28 +103,31 @@ def table_iii(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
 def table_iv(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     ev = cfg.evaluate
     rows = []
-    for c in ["dt", *ev.baselines]:
+    for c in controllers(cfg):
         for setting, label in (("test", "single interaction"), ("continuous", f"continuous, {ev.continuous_s:g} s")):
             f = frame_of(cfg, frames, setting, c)
             if f is None:
                 continue
+            served = max(1, f["vehicles_entered"].sum())
             rows.append({"traffic": label, "controller": c, "episodes": len(f),
                          "vehicles_per_episode": round(f["vehicles_entered"].mean(), 1),
-                         "return_per_vehicle": round(f["return"].sum() / max(1, f["vehicles_entered"].sum()), 2),
+                         "return_per_vehicle": round(f["return"].sum() / served, 2),
                          "collision_rate": round(f["collision"].mean(), 3),
-                         "mean_delay_s": round(f["mean_delay_s"].mean(), 2), "stuck_rate": round(f["stuck"].mean(), 3)})
+                         "collisions_per_vehicle": round(f["collisions"].sum() / served, 4),
+                         "collisions_per_5_vehicles": round(5 * f["collisions"].sum() / served, 3),
+                         "mean_delay_s": round(f["mean_delay_s"].mean(), 2), "stuck_rate": round(f["stuck"].mean(), 3),
+                         **filter_row(f)})
     return pd.DataFrame(rows)
 
 
 def table_v(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     from experiments.run import settings, table_settings
 
-    ev = cfg.evaluate
     rows = []
     for setting in table_settings(cfg)["V"]:
         kw = settings(cfg)[setting]
         label = f"{kw.get('network', cfg.env.network)}, {kw.get('vehicles', cfg.scenario.n_vehicles)} vehicles"
-        for c in ["dt", *ev.baselines]:
+        for c in controllers(cfg):
             f = frame_of(cfg, frames, setting, c)
             if f is not None:
                 rows.append({"setting": label, "controller": c, **metrics_row(f)})
@@ -121,7 +139,8 @@ TITLES = {
     "II": "Table II: DT against AIM and the optimal schedule, scenario by scenario (training distribution)",
     "III": "Table III: velocity noise (executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step)",
     "IV": "Table IV: continuous flow (Poisson arrivals, at most max_in_area vehicles in the network at once) "
-          "against single interactions; a collision ends an episode",
+          "against single interactions; in continuous flow a collision takes its vehicles out and the run goes on "
+          "(collision_rate: runs with any), in single interactions it ends the episode",
     "V": "Table V: other traffic and intersection (DT trained on the experiment's own setting)",
 }
 
@@ -148,7 +167,8 @@ def write(cfg: ExperimentConfig, out: Path, frames: dict, model: Path, runner) -
     lines = [f"# Experiment {cfg.name}", "",
              f"{ev.scenarios} scenarios per table; {cfg.scenario.n_vehicles} vehicles on {cfg.env.network} "
              f"unless the table says otherwise. The DT of Tables II, III and V was trained with collision share "
-             f"{ev.model_share}. Lengths in s; an episode ends at a collision.", ""]
+             f"{ev.model_share}; dt+filter is the same model behind the safety filter (interventions: share of "
+             f"driving vehicle-steps it changed). Lengths in s; a single interaction ends at a collision.", ""]
     for name, table in tables.items():
         lines += [f"## {TITLES[name]}", "", format_table(table.fillna("")), ""]
     if figures:

@@ -31,6 +31,7 @@ import yaml
 
 from dt.dataset import write_json_atomic
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
+from experiments.registry import split_filter
 from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
 
 
@@ -163,13 +164,14 @@ def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network
     scenarios = ev.scenarios
     if flow:
         env = replace(env, max_in_area=ev.max_in_area, admit_until_s=ev.continuous_s,
-                      max_episode_s=ev.continuous_s + 120.0)
+                      max_episode_s=ev.continuous_s + 120.0, end_on_collision=not ev.continuous_remove_collided,
+                      remove_collided=ev.continuous_remove_collided)
         scenario = replace(scenario, flow_s=ev.continuous_s, flow_rate_vps=ev.arrival_rate_vps)
         scenarios = ev.continuous_episodes
     return SimulateJob(controller=controller, scenarios=scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
                        stream=stream, env=env, scenario=scenario, trajectories=trajectories,
                        model_path=None if model is None else str(model), batch=ev.batch,
-                       target_return=ev.target_return or None)
+                       target_return=ev.target_return or None, filter=cfg.filter)
 
 
 def settings(cfg: ExperimentConfig) -> dict[str, dict]:
@@ -196,7 +198,9 @@ def drives_under_noise(controller: str) -> bool:
 
 def evaluation_name(setting: str, controller: str, share: float | None = None) -> str:
     """Name of an evaluation (and of its CSV): setting and controller, and the DT's collision share."""
-    return f"{setting}-dt-collision-{share:.2f}" if controller == "dt" else f"{setting}-{controller}"
+    if split_filter(controller)[0] == "dt":
+        return f"{setting}-{controller}-collision-{share:.2f}"
+    return f"{setting}-{controller}"
 
 
 def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]) -> list[Evaluation]:
@@ -207,9 +211,10 @@ def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]
         for setting in names:
             kw = settings(cfg)[setting]
             for share in (models if table == "I" else [ev.model_share]):
-                name = evaluation_name(setting, "dt", share)
-                stage = runner.model_stage(share)[0]
-                wanted.setdefault(name, Evaluation(name, job(cfg, "dt", model=models[share], **kw), stage))
+                for dt in ev.dt_controllers:
+                    name = evaluation_name(setting, dt, share)
+                    stage = runner.model_stage(share)[0]
+                    wanted.setdefault(name, Evaluation(name, job(cfg, dt, model=models[share], **kw), stage))
             for controller in ev.baselines:
                 if setting == "noise" and not drives_under_noise(controller):
                     continue

@@ -21,7 +21,8 @@ import pandas as pd
 from tqdm import tqdm
 
 from experiments.process import settle_heap
-from experiments.registry import make_controller
+from aim.safety import FilterConfig, FilteredBatch
+from experiments.registry import make_controller, split_filter
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
@@ -30,8 +31,9 @@ from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import DRIVING, Controller
 
 EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
-                   "collision", "collision_sumo", "collision_geometric", "mean_delay_s", "stuck",
-                   "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2")
+                   "collision", "collision_sumo", "collision_geometric", "collisions", "mean_delay_s", "stuck",
+                   "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2", "interventions",
+                   "mean_correction_mps2", "filter_infeasible")
 TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
                       "route_pos_m", "length_m", "width_m", "accel_mps2")
 
@@ -57,6 +59,8 @@ class SimulateJob:
     """Initial return-to-go of the 'dt' controller (default: the mean return of its training episodes)."""
     ensemble_age_weight: float | None = None
     """The 'dt' controller's weighting of its action chunks' predictions (default: the model's)."""
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    """The safety filter of a 'NAME+filter' controller."""
     torch_threads: int = 1
     """CPU threads for the 'dt' controller's forward passes in each process. One: the default of one
     worker per core then leaves none idle and none oversubscribed (that ran 2x slower here), and a
@@ -118,18 +122,21 @@ controller starts each episode afresh in `reset`."""
 def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
     """Run scenarios `indices` of the job in this process."""
     scenarios = [make_scenario(job.env.network, job.scenario, job.stream, job.seed, i) for i in indices]
-    if job.controller == "dt":
+    base, filtered = split_filter(job.controller)
+    if base == "dt":
         import torch
 
         from dt.policy import BatchedDT
 
         torch.set_num_threads(job.torch_threads)
         policy = BatchedDT(job.model_path, job.target_return, job.ensemble_age_weight)
+        if filtered:
+            policy = FilteredBatch(policy, job.filter)
         records = run_batched(_tiled_for(job), policy, scenarios)
     else:
-        key = f"{job.controller}:{job.model_path}"
+        key = f"{job.controller}:{job.model_path}:{job.filter}"
         if key not in _CONTROLLERS:
-            _CONTROLLERS[key] = make_controller(job.controller, job.model_path)
+            _CONTROLLERS[key] = make_controller(job.controller, job.model_path, job.filter)
         controller = _CONTROLLERS[key]
         env = _env_for(job, controller.junction_type)
         records = [run_episode(env, controller, s) for s in scenarios]
@@ -146,7 +153,7 @@ def _chunks(job: SimulateJob, workers: int) -> list[list[int]]:
     """Scenario indices per task. A 'dt' task is one batch: fixed by `batch`, not by the workers, so the
     episodes played together (and so the results) do not depend on the number of workers."""
     n = job.scenarios
-    size = job.batch if job.controller == "dt" else max(1, min(25, n // (workers * 4) or 1))
+    size = job.batch if split_filter(job.controller)[0] == "dt" else max(1, min(25, n // (workers * 4) or 1))
     return [list(range(k, min(k + size, n))) for k in range(0, n, size)]
 
 

@@ -61,7 +61,7 @@ def run_batched(tiled: TiledEnvs, policy: BatchPolicy, scenarios: list[Scenario]
                 st["rewards"].append(result.reward)
             st["obs"].append(result.obs)
             if st["rewards"] and (result.terminated or result.truncated):
-                records[st["k"]] = _record(env, st)
+                records[st["k"]] = _record(env, st, getattr(policy, "slot_metrics", None), slot)
                 del slots[slot]
                 if queue:
                     start(slot)
@@ -75,10 +75,13 @@ def run_batched(tiled: TiledEnvs, policy: BatchPolicy, scenarios: list[Scenario]
     return [records[k] for k in range(len(scenarios))]
 
 
-def _record(env: IntersectionEnv, st: dict) -> EpisodeRecord:
+def _record(env: IntersectionEnv, st: dict, slot_metrics, slot: int) -> EpisodeRecord:
     observations = tuple(st["obs"])
     rewards = np.asarray(st["rewards"])
     executed = executed_accels(observations, env.cfg.dt_s)
     lim = env.cfg.accel_limit_mps2
     actions = np.clip(np.nan_to_num(np.asarray(st["actions"], dtype=float)), -lim, lim)
-    return EpisodeRecord(env.scenario, observations, actions, rewards, summarise(env, observations, rewards, executed))
+    metrics = summarise(env, observations, rewards, executed)
+    if slot_metrics is not None:  # a filtered policy's interventions
+        metrics.update(slot_metrics(slot))
+    return EpisodeRecord(env.scenario, observations, actions, rewards, metrics)

@@ -1,10 +1,12 @@
-"""The controllers that need no planner: everyone at full speed, and SUMO's own right-of-way rules."""
+"""The controllers that need no planner: everyone at full speed, random accelerations, and SUMO's own
+right-of-way rules."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from sumo_bridge.scenarios import STREAM_TAGS
 from sumo_bridge.types import EpisodeContext, Observation
 
 
@@ -20,6 +22,23 @@ class Uncoordinated:
 
     def act(self, obs: Observation) -> np.ndarray:
         return np.full(len(obs.status_codes), self._accel_mps2)
+
+
+class RandomController:
+    """Uniform accelerations in [-limit, limit] for every vehicle every step, drawn from the scenario's own
+    seed, so scenario i is the same random run each time: an adversary for the safety filter."""
+
+    name = "random"
+    drives = True
+    junction_type = "priority"
+
+    def reset(self, context: EpisodeContext) -> None:
+        s = context.scenario
+        self._accel_mps2 = context.accel_limit_mps2
+        self._rng = np.random.default_rng(np.random.SeedSequence([0x4A4D, STREAM_TAGS.get(s.stream, 0), s.seed, s.index]))
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self._rng.uniform(-self._accel_mps2, self._accel_mps2, size=len(obs.status_codes))
 
 
 @dataclass

@@ -38,6 +38,9 @@ class EnvConfig:
     reward_collision_penalty: float = 100.0
     """c2: charged once to each vehicle the first time it collides."""
     end_on_collision: bool = True
+    remove_collided: bool = False
+    """With end_on_collision off: the vehicles of a collision are taken out of the simulation (they count
+    as having left, without a delay) and the episode goes on, as continuous flow's per-vehicle rate needs."""
     max_episode_s: float = 120.0
     """An episode still running after this is truncated and its vehicles count as stuck [s]."""
     vehicle: VehicleType = field(default_factory=VehicleType)
@@ -184,7 +187,7 @@ class IntersectionEnv:
     def _arm_clear(self, i: int) -> bool:
         """The vehicle let in before i on its arm has entered and moved a car length plus the gap on."""
         origin = self.scenario.vehicles[i].origin
-        need = 2 * self.cfg.vehicle.length_m + INSERT_OFFSET_M + self.cfg.entry_gap_m
+        need = 2 * self.cfg.vehicle.length_m + INSERT_OFFSET_M + self.cfg.entry_gap_m  # = context.entry_gate_m
         for j in range(i - 1, -1, -1):
             if self.scenario.vehicles[j].origin == origin and self.admitted_step[j] < 1 << 62:
                 return self.status[j] == LEFT or (self.status[j] == DRIVING and self.route_pos[j] >= need)
@@ -221,13 +224,16 @@ class IntersectionEnv:
         """Continuous flow: vehicles let in so far."""
         self.collision_sumo = False
         self.collision_geometric = False
+        self.collision_pairs: set[tuple[int, int]] = set()
+        """Every pair of vehicles found colliding in the episode."""
 
     @property
     def context(self) -> EpisodeContext:
         c = self.cfg
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
                               c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
-                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0)
+                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise,
+                              2 * c.vehicle.length_m + INSERT_OFFSET_M + c.entry_gap_m)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:
@@ -273,14 +279,27 @@ class IntersectionEnv:
         if self.pending:
             self._admit()
         pairs = self._collisions(collisions)
-        terminated = self._left + self.dropped == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
         reward = self._reward(pairs)
+        if pairs:
+            self.collision_pairs.update(pairs)
+            if self.cfg.remove_collided and not self.cfg.end_on_collision:
+                self._remove_collided(pairs)
+        terminated = self._left + self.dropped == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
         return StepResult(self.observation(reward), reward, terminated, self._truncated(), pairs)
+
+    def _remove_collided(self, pairs: tuple[tuple[int, int], ...]) -> None:
+        for i in sorted({k for pair in pairs for k in pair}):
+            if self.status[i] == DRIVING:
+                self.session.remove(self.ids[i])
+                self.status[i], self.speed[i] = LEFT, 0.0
+                self.x[i], self.y[i] = self._dest[i]
+                self.driving.remove(i)
+                self._left += 1
 
     def _register(self, departed: tuple[str, ...], arrived: tuple[str, ...]) -> None:
         for vid in arrived:
             i = self._index.get(vid)
-            if i is not None:
+            if i is not None and self.status[i] == DRIVING:
                 self.status[i], self.exit_step[i], self.speed[i] = LEFT, self.step_count, 0.0
                 self.route_pos[i] = self.vehicle_routes[i].length_m
                 self.x[i], self.y[i] = self._dest[i]

@@ -49,6 +49,9 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
     lim = env.cfg.accel_limit_mps2
     acts = np.clip(np.nan_to_num(np.asarray(actions, dtype=float)), -lim, lim) if controller.drives else executed
     metrics = summarise(env, tuple(observations), np.asarray(rewards), executed)
+    extra = getattr(controller, "episode_metrics", None)  # a filtered controller's interventions
+    if extra is not None:
+        metrics.update(extra())
     return EpisodeRecord(scenario, tuple(observations), acts, np.asarray(rewards), metrics)
 
 
@@ -63,6 +66,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collision": bool(env.collision_sumo or env.collision_geometric),
         "collision_sumo": bool(env.collision_sumo),
         "collision_geometric": bool(env.collision_geometric),
+        "collisions": len(env.collision_pairs),
         "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),

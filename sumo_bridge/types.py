@@ -104,6 +104,11 @@ class EpisodeContext:
     """Route position of a vehicle's front bumper when it enters [m]."""
     continuous: bool = False
     """Continuous flow: vehicles enter when the area has room, not at their scenario times."""
+    speed_noise: float = 0.0
+    """Bound u_max of the velocity noise: executed speed = commanded x (1 + u), |u| <= u_max."""
+    entry_gate_m: float = 0.0
+    """Continuous flow: a vehicle enters an arm only once the one let in before it is beyond this route
+    position [m]."""
 
 
 class Controller(Protocol):

@@ -47,6 +47,13 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
     assert len(episodes) == 6 and (episodes["controller"] == "dt").all()
     assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
     assert outs[0] == outs[1]  # a batch is fixed by --batch, so results do not depend on the workers
+    filtered = tmp_path / "filtered"  # the barely trained model is an adversary for the filter
+    done = intersect("simulate", "--controller", "dt+filter", "--model", str(run), "--scenarios", "6", "--batch", "3",
+                     "--out", str(filtered), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    behind = pd.read_csv(filtered / "episodes.csv")
+    assert not behind["collision"].any() and not behind["stuck"].any() and behind["interventions"].notna().all()
+    assert (behind["controller"] == "dt+filter").all()
     done = intersect("imitation", "--model", str(run), "--config", str(cfg), "--scenarios", "2")
     assert done.returncode == 0, done.stderr
     header, _, row = done.stdout.strip().splitlines()

@@ -20,7 +20,7 @@ EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
 TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
-        "evaluate": {"scenarios": 3, "batch": 3}}
+        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 2, "continuous_s": 60.0}}
 TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3}}
 
 
@@ -68,6 +68,14 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
         t1 = pd.read_csv(out / "table_I.csv")
         assert sorted(t1.loc[t1["controller"] == "dt", "collision_share"]) == sorted(cfg.evaluate.collision_shares)
         assert set(cfg.evaluate.baselines) <= set(t1["controller"])
+        filtered = t1[t1["controller"] == "dt+filter"]  # beside every dt row, on the same scenarios
+        assert sorted(filtered["collision_share"]) == sorted(cfg.evaluate.collision_shares)
+        assert (filtered["collision_rate"] == 0).all() and filtered["interventions"].between(0, 1).all()
+        assert t1.loc[t1["controller"] == "aim", "interventions"].isna().all()
+    if "IV" in cfg.evaluate.tables:
+        t4 = pd.read_csv(out / "table_IV.csv")
+        assert {"collisions_per_vehicle", "collisions_per_5_vehicles"} <= set(t4.columns)
+        assert "dt+filter" in set(t4["controller"])
     if "II" in cfg.evaluate.tables:
         assert (out / "fig3_loss.png").is_file() and list((out / "fcd").glob("*.sumocfg"))
     resolved = yaml.safe_load((out / "config.yaml").read_text())

@@ -1,0 +1,789 @@
+"""A safety filter around any controller: its accelerations are kept while a collision-free future is.
+
+The invariant, checked for the state after every step. Each driving vehicle is either
+
+- free: braking at the limit b from now on it stops before its entry line (`stop_margin_m` short of
+  it) and a spacing behind the least positions its leader on the arm can be at; and, while another
+  vehicle is still to enter its arm, it can get far enough ahead for the entrant to stop behind it; or
+- committed: it holds a reservation (tiles x steps, with AIM's static and time buffers) of every
+  position between the two edges of its tube: the fast edge, full acceleration from where it committed
+  (noise at its bound on every step), and the slow edge, `commit_min_accel_mps2` from there until it
+  has cleared the box's tiles, then that speed held after a pause of `exit_slack_s`. It is inside its
+  tube, and the tubes of vehicles on a shared lane keep their spacing.
+
+A free vehicle never enters the box and a committed one only inside a tube no other tube overlaps, so
+no two footprints meet while the invariant holds. Why the filter can always keep it:
+
+- braking keeps a free vehicle free: its braking future can only shrink, and its followers' bounds
+  were taken against exactly the least future of it;
+- accelerating keeps a committed vehicle in its tube: the slow edge never outruns full acceleration;
+- every constraint is monotone in the vehicle's own acceleration, so the accelerations that keep it
+  form an interval; the filter keeps the proposal if it lies inside and otherwise moves it to the
+  nearer end (the least change);
+- a free vehicle whose proposal would carry it past the point from which it can still stop asks for a
+  reservation of its tube from where it is, and goes on unchanged when it gets one.
+
+Liveness: a committed vehicle's slow edge leaves the route in bounded time, and its reservation goes
+with it (a tile's cells are given back as soon as the vehicle has passed them), so a free vehicle that
+the inner controller wants to move gets a reservation once the box in front of it is free. A vehicle
+the inner controller itself holds still is not moved by the filter: it waits where it was held.
+
+Noise (executed speed x (1 + u), |u| <= `speed_noise`): the next step is judged at both ends of the
+bound exactly; the fast edge compounds the bound step after step (exact, as the dynamics are
+monotone); the braking futures and the slow edge scale each step's nominal speed by 1 -+ u. Noise that
+stays at its bound step after step is beyond what any controller can answer: at speed v braking
+changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u (7.65
+m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden: where
+no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
+pushed out by noise), the filter brakes a free vehicle or accelerates a committed one and counts the
+vehicle-step in `filter_infeasible`. docs: README, "The safety filter".
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from aim.manager import ReservationTable
+from aim.tiles import RouteCoverage, TileGrid, grid_for_routes, route_coverage
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
+
+FILTER_SUFFIX = "+filter"
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The safety filter's margins; tile and buffer defaults are AIM's (AIM4's)."""
+
+    commit_slack_s: float = 0.0
+    """How far behind its least-progress crossing a committed vehicle may fall [s]."""
+    exit_slack_s: float = 1.0
+    """Once a committed vehicle has cleared the box's tiles it may fall this far behind its slow edge [s]:
+    freedom on the exit lane that costs no reserved tile time, only spacing to those that follow it."""
+    commit_min_accel_mps2: float = 1.5
+    """A committed vehicle keeps ahead of accelerating at this from where it committed until its rear
+    has cleared the box, then of holding that speed: the inner controller's freedom once committed,
+    paid for in reserved time (the slow edge of the tube)."""
+    stop_margin_m: float = 0.5
+    """A free vehicle stops this far before its entry line [m]."""
+    follow_gap_m: float = 1.0
+    """Least bumper-to-bumper gap to the vehicle ahead on a shared lane [m]."""
+    tile_m: float = 1.0
+    static_buffer_m: float = 0.25
+    time_buffer_inner_s: float = 0.1
+    time_buffer_edge_s: float = 0.25
+    sample_m: float = 0.05
+    commit_retry_s: float = 0.2
+    """A free vehicle refused a reservation asks again after this long [s]."""
+    noise_sigmas: float = 4.0
+    """Under velocity noise the braking distances and the slow edge keep this many standard deviations
+    of the noise's spread (independent draws each step) beyond their values at the noise's bound."""
+    check_invariant: bool = False
+    """Test mode: raise InvariantError when a state breaks the invariant that the filter had not
+    already counted as infeasible."""
+
+    def __post_init__(self) -> None:
+        for name in ("tile_m", "sample_m", "commit_retry_s", "commit_min_accel_mps2"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"filter.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("commit_slack_s", "exit_slack_s", "noise_sigmas", "stop_margin_m", "follow_gap_m", "static_buffer_m", "time_buffer_inner_s",
+                     "time_buffer_edge_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"filter.{name} must be a finite number >= 0, got {value}")
+
+
+_COVERAGE: dict[tuple, tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]] = {}
+"""Tile grid and route coverages by network geometry and tile settings: a pure function of them, computed
+once per process (a tenth of a second per net) instead of once per episode slot."""
+
+
+class InvariantError(AssertionError):
+    """A state the filter let happen breaks its invariant (raised only with `check_invariant`)."""
+
+
+# ---- one vehicle's futures (positions at the next steps, pure numpy) -------------------------------------
+def next_speed(v: float, a: float, dt: float, v_max: float, u: float) -> float:
+    """The environment's executed speed: (v + a dt)(1 + u), clipped to [0, v_max]."""
+    w = (v + a * dt) * (1.0 + u)
+    return v_max if w > v_max else (0.0 if w < 0.0 else w)
+
+
+def stop_distance_m(v: float, b: float, dt: float, scale: float) -> float:
+    """Distance covered braking at b from speed v, every executed speed times `scale`."""
+    m = int(v / (b * dt) + 1e-9)
+    return scale * dt * (m * v - b * dt * m * (m + 1) / 2) if m > 0 else 0.0
+
+
+def brake_spread_m(v: float, b: float, dt: float, u: float) -> float:
+    """Standard deviation of where braking at b from v stops under noise uniform in [-u, u] on every
+    step (each step's deviation of the executed speed carries on to every later step): about
+    dt u b dt sqrt(sum_i i^4 / 3) over the m braking steps (2.8 m from 10 m/s at u = 0.02, as a
+    simulation of the draws gives)."""
+    m = int(v / (b * dt) + 1e-9)
+    if u <= 0 or m <= 0:
+        return 0.0
+    return dt * u * b * dt * math.sqrt(m * (m + 1) * (2 * m + 1) * (3 * m * m + 3 * m - 1) / 90.0)
+
+
+def go_spread_m(speeds_mps: np.ndarray, dt: float, u: float) -> np.ndarray:
+    """Standard deviation of the position after each step of a saturated plan moving on at nominal
+    `speeds_mps` under noise uniform in [-u, u] on every step: sqrt(u^2/3 sum_j v_j^2 (k - j + 1)^2) dt."""
+    j = np.arange(1, len(speeds_mps) + 1, dtype=float)
+    w = np.asarray(speeds_mps, dtype=float) ** 2
+    s0, s1, s2 = np.cumsum(w), np.cumsum(j * w), np.cumsum(j * j * w)
+    k1 = j + 1.0
+    return dt * u / math.sqrt(3.0) * np.sqrt(np.maximum(k1 * k1 * s0 - 2 * k1 * s1 + s2, 0.0))
+
+
+def brake_positions(s: float, v: float, b: float, dt: float, scale: float) -> np.ndarray:
+    """Positions after 1, 2, ... steps of braking at b until stopped (at least one entry)."""
+    k = np.arange(1, max(1, int(math.ceil(v / (b * dt) - 1e-9))) + 1)
+    return s + dt * np.cumsum(np.maximum(v - k * b * dt, 0.0) * scale)
+
+
+def go_speeds(v: float, a: float, dt: float, v_max: float, u: float, n: int) -> np.ndarray:
+    """Executed speeds after 1..n steps of accelerating at a, noise u on every step compounding
+    (v' = (v + a dt)(1 + u), clipped to v_max): the exact bound for u > 0, since the map is monotone."""
+    k = np.arange(1, n + 1)
+    if abs(u) < 1e-12:
+        return np.minimum(v + k * a * dt, v_max)
+    r = 1.0 + u
+    fixed = -r * a * dt / (r - 1.0)
+    return np.minimum(fixed + r ** k * (v - fixed), v_max)
+
+
+def go_positions(s: float, v: float, a: float, dt: float, v_max: float, u: float, end_m: float,
+                 compound: bool) -> np.ndarray:
+    """Positions after 1, 2, ... steps of accelerating at a up to v_max, until beyond `end_m`; the noise
+    compounds (`compound`, the fast edge) or scales each step's nominal speed by 1 + u."""
+    slowest = max(min(v + a * dt, v_max) * (1.0 - abs(u)) ** 2, 1e-3)
+    n = int(max(end_m - s, 0.0) / (slowest * dt)) + 2
+    n = min(n, int(max(v_max - v, 0.0) / (a * dt)) + 4 + int(max(end_m - s, 0.0) / (v_max * (1.0 - abs(u)) * dt)))
+    w = go_speeds(v, a, dt, v_max, u, n) if compound else np.minimum(go_speeds(v, a, dt, v_max, 0.0, n) * (1.0 + u), v_max)
+    p = s + dt * np.cumsum(w)
+    last = int(np.searchsorted(p, end_m, side="left"))
+    return p[:last + 1]
+
+
+def slow_edge(s: float, v: float, a: float, dt: float, v_max: float, u: float, clear_m: float,
+              end_m: float, pause_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A committed vehicle's least progress: from (s, v) accelerating at a (executed speeds times 1 - u)
+    until it has cleared the box's tiles at `clear_m`, then, after standing for `pause_steps`, holding
+    that speed to `end_m`. Positions from now (the first is s) and bounds on the nominal speeds they
+    move on at."""
+    n = int(math.ceil(max(v_max - v, 0.0) / (a * dt))) + int(max(clear_m - s, 0.0) / max(v * dt, 1e-3) + 1) + 2
+    n = min(n, int(math.sqrt(2 * max(clear_m - s, 0.0) / a) / dt) + 3) if v < a * dt else n
+    k = np.arange(1, n + 1)
+    w = np.minimum(v + k * a * dt, v_max)
+    p = s + dt * np.cumsum(w * (1.0 - u))
+    c = min(int(np.searchsorted(p, clear_m, side="left")), n - 1)
+    held = w[c]
+    rest = int(max(end_m - p[c], 0.0) / (held * (1.0 - u) * dt)) + 2
+    tail = p[c] + dt * held * (1.0 - u) * np.arange(1, rest + 1)
+    pos = np.concatenate(([s], p[:c + 1], np.full(pause_steps, p[c]), tail))
+    speed = np.concatenate(([v], w[:c + 1], np.full(pause_steps + rest, held)))
+    last = int(np.searchsorted(pos, end_m, side="left"))
+    return pos[:last + 1], speed[:last + 1]
+
+
+class Tube:
+    """A committed vehicle's reserved positions: fast edge `hi` and slow edge `lo` at steps
+    `start`, `start` + 1, ... (both run until the slow edge has left the route). `lo_speed[k]` bounds
+    the slow edge from step k on: it never moves on faster than full acceleration from that speed."""
+
+    __slots__ = ("start", "hi", "lo", "lo_speed", "end")
+
+    def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray) -> None:
+        n = max(len(hi), len(lo))
+        self.start = start
+        self.hi = _padded(hi, n)
+        self.lo = _padded(lo, n)
+        self.lo_speed = lo_speed
+        self.end = start + n - 1
+
+    def at(self, step: int, n: int, edge: str) -> np.ndarray:
+        """`n` positions of one edge from `step`; NaN where the tube has ended (the vehicle is gone)."""
+        arr = self.hi if edge == "hi" else self.lo
+        k = step - self.start
+        out = np.full(n, np.nan)
+        part = arr[max(k, 0):max(k, 0) + n]
+        out[:len(part)] = part
+        return out
+
+
+@dataclass
+class Stats:
+    """Per episode: driving vehicle-steps, those whose acceleration changed, the changes' sum, and the
+    vehicle-steps where no acceleration kept the invariant."""
+
+    steps: int = 0
+    changed: int = 0
+    change_sum_mps2: float = 0.0
+    infeasible: int = 0
+
+    def metrics(self) -> dict[str, float]:
+        return {"interventions": self.changed / self.steps if self.steps else 0.0,
+                "mean_correction_mps2": self.change_sum_mps2 / self.changed if self.changed else 0.0,
+                "filter_infeasible": self.infeasible}
+
+
+class Supervisor:
+    """The invariant's bookkeeping for one episode and the correction of a step's accelerations."""
+
+    def __init__(self, cfg: FilterConfig = FilterConfig()) -> None:
+        self.cfg = cfg
+
+    # ---- set-up ------------------------------------------------------------------------------------
+    def reset(self, ctx: EpisodeContext) -> None:
+        self.ctx = ctx
+        grid, coverage = self._coverage(ctx)
+        self.cover = [coverage[(r.origin, r.destination)] for r in ctx.routes]
+        edge = grid.is_edge()
+        self.buffer_steps = np.where(edge, self.cfg.time_buffer_edge_s, self.cfg.time_buffer_inner_s) / ctx.dt_s
+        self.table = ReservationTable(grid.n_tiles)
+        n = len(ctx.routes)
+        self.tubes: list[Tube | None] = [None] * n
+        self.held: list[tuple[np.ndarray, ...] | None] = [None] * n
+        """Per committed vehicle, its reserved cell ranges by stretch end: (end [m], tile, first step,
+        last step), sorted by end, and how many of them have been given back."""
+        self.released = [0] * n
+        self.stats = Stats()
+        self.spacing_m = ctx.vehicle_length_m + self.cfg.follow_gap_m
+        self.slack_steps = int(round(self.cfg.commit_slack_s / ctx.dt_s))
+        self.entry_steps = [int(round(v.entry_time_s / ctx.dt_s)) for v in ctx.scenario.vehicles]
+        self.next_commit = [0] * n
+        self.retry_steps = max(1, int(round(self.cfg.commit_retry_s / ctx.dt_s)))
+        self._flagged: set[int] = set()
+
+    def _coverage(self, ctx: EpisodeContext) -> tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]:
+        """Keyed by the routes' shape, not their ids: the copies of a tiled net share one computation."""
+        c = self.cfg
+        key = (ctx.scenario.network, ctx.vehicle_length_m, ctx.vehicle_width_m, c.tile_m, c.static_buffer_m, c.sample_m,
+               tuple((r.origin, r.destination, r.length_m) for r in ctx.network_routes))
+        if key not in _COVERAGE:
+            grid = grid_for_routes(list(ctx.network_routes), c.tile_m, ctx.vehicle_width_m)
+            cover = {(r.origin, r.destination): route_coverage(r, grid, ctx.vehicle_length_m, ctx.vehicle_width_m,
+                                                               c.static_buffer_m, c.sample_m) for r in ctx.network_routes}
+            _COVERAGE[key] = (grid, cover)
+        return _COVERAGE[key]
+
+    # ---- each step ---------------------------------------------------------------------------------
+    def correct(self, obs: Observation, proposed: np.ndarray) -> np.ndarray:
+        """The accelerations to command: each proposal kept where it keeps the invariant, else the nearest
+        one that does."""
+        ctx, lim = self.ctx, self.ctx.accel_limit_mps2
+        step = int(round(obs.time_s / ctx.dt_s))
+        driving = [i for i, st in enumerate(obs.status_codes) if st == DRIVING]
+        self._release(obs, driving, step)
+        if self.cfg.check_invariant:
+            self._assert_invariant(obs, driving, step)
+        self._flagged = set()
+        self._step, self._obs, self._futures = step, obs, {}
+        out = np.zeros(len(obs.status_codes))
+        order = sorted(driving, key=lambda i: ctx.routes[i].box_entry_m - obs.route_pos[i])
+        leaders = self._leaders(obs, driving)
+        for i in order:
+            a_p = float(proposed[i]) if i < len(proposed) else 0.0
+            a_p = self._effective(i, 0.0 if a_p != a_p else min(max(a_p, -lim), lim))
+            a = self._committed_accel(i, a_p) if self.tubes[i] is not None else self._free_accel(i, a_p, leaders)
+            a = self._effective(i, a)
+            out[i] = a
+            self.stats.steps += 1
+            if abs(a - a_p) > 1e-9:
+                self.stats.changed += 1
+                self.stats.change_sum_mps2 += abs(a - a_p)
+        return out
+
+    def _effective(self, i: int, a: float) -> float:
+        """The acceleration the commanded speed carries out: v + a dt clipped to [0, v_max], so that a
+        proposal beyond the speed limit and the limit itself count as the same command."""
+        v, dt = self._obs.speed[i], self.ctx.dt_s
+        w = v + a * dt
+        return a if 0.0 <= w <= self.ctx.v_max_mps else ((self.ctx.v_max_mps if w > 0 else 0.0) - v) / dt
+
+    def _leaders(self, obs: Observation, driving: list[int]) -> dict[int, int]:
+        """Each driving vehicle's nearest driving vehicle ahead on its arm; and, kept for this step, the
+        next vehicle still to enter each arm behind the last one on it."""
+        routes, out, last = self.ctx.routes, {}, {}
+        for i in sorted(driving, key=lambda i: -obs.route_pos[i]):
+            arm = routes[i].origin
+            if arm in last:
+                out[i] = last[arm]
+            last[arm] = i
+        self._entrants = {}
+        for j, st in enumerate(obs.status_codes):
+            arm = routes[j].origin
+            if st == WAITING and arm in last and last[arm] not in self._entrants:
+                self._entrants[last[arm]] = j
+        return out
+
+    # ---- a free vehicle ----------------------------------------------------------------------------
+    def _free_accel(self, i: int, a_p: float, leaders: dict[int, int]) -> float:
+        lim = self.ctx.accel_limit_mps2
+        leader, entrant = leaders.get(i), self._entrants.get(i)
+        stop_max = self._stop_bound(i, self._line(i))
+        lead_ok = leader is None or self._behind_one(i, leader, a_p)
+        low_ok = entrant is None or self._ahead_of_entrant(i, entrant, a_p)
+        if a_p <= stop_max and lead_ok and low_ok:
+            return a_p
+        front_free = leader is None or self.tubes[leader] is not None
+        if front_free and a_p > stop_max and self._step >= self.next_commit[i]:
+            if self._commit(i):
+                return self._committed_accel(i, a_p)
+            self.next_commit[i] = self._step + self.retry_steps
+        upper = min(stop_max, a_p if lead_ok else self._leader_bound(i, leader, a_p))
+        if upper < -lim - 1e-6:
+            self._flag(i)
+            return -lim
+        a = max(min(a_p, upper), -lim)
+        if entrant is not None and not self._ahead_of_entrant(i, entrant, a):
+            low = _smallest(lambda x: self._ahead_of_entrant(i, entrant, x), -lim, lim)
+            if low is None or low > upper:
+                self._flag(i)  # the vehicles ahead come first
+                return a
+            a = max(a, low)
+        return a
+
+    def _flag(self, i: int) -> None:
+        self.stats.infeasible += 1
+        self._flagged.add(i)
+
+    def _line(self, i: int) -> float:
+        return self.ctx.routes[i].box_entry_m - self.cfg.stop_margin_m
+
+    def _one_step(self, i: int, a: float, u: float) -> tuple[float, float]:
+        ctx, obs = self.ctx, self._obs
+        v1 = next_speed(obs.speed[i], a, ctx.dt_s, ctx.v_max_mps, u)
+        return obs.route_pos[i] + v1 * ctx.dt_s, v1
+
+    def _stop_far(self, v: float) -> float:
+        """The longest braking distance from v: speeds at the top of the noise bound, plus
+        `noise_sigmas` of the noise's spread."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        return stop_distance_m(v, b, dt, 1.0 + u) + self.cfg.noise_sigmas * brake_spread_m(v, b, dt, u)
+
+    def _stop_near(self, v: float) -> float:
+        """The shortest braking distance from v, the same way."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        return max(0.0, stop_distance_m(v, b, dt, 1.0 - u) - self.cfg.noise_sigmas * brake_spread_m(v, b, dt, u))
+
+    def _stop_bound(self, i: int, stop_at_m: float) -> float:
+        """The largest acceleration after which i, braking, stops by `stop_at_m` (fastest noise);
+        -inf if none does."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        room = stop_at_m - self._obs.route_pos[i]
+        if u > 0:  # the spread is not linear in the speed: bisection on it
+            if room < -1e-6:
+                return -math.inf
+            lo, hi = 0.0, ctx.v_max_mps
+            if hi * ctx.dt_s + self._stop_far(hi) <= room:
+                return math.inf
+            for _ in range(30):
+                mid = (lo + hi) / 2
+                lo, hi = (mid, hi) if mid * ctx.dt_s + self._stop_far(mid) <= room + 1e-9 else (lo, mid)
+            v1 = lo
+        else:
+            v1 = _max_speed_stopping_within(room, ctx.accel_limit_mps2, ctx.dt_s, 1.0)
+        if v1 < 0:
+            return -math.inf
+        if v1 >= ctx.v_max_mps:
+            return math.inf
+        return (v1 / (1.0 + u) - self._obs.speed[i]) / ctx.dt_s
+
+    def _least_future(self, j: int) -> np.ndarray:
+        """The least positions vehicle j can be at in the coming steps, whatever it is commanded."""
+        if j not in self._futures:
+            tube, ctx = self.tubes[j], self.ctx
+            rest = tube.lo[self._step + 1 - tube.start:] if tube is not None else ()
+            if len(rest):
+                self._futures[j] = rest
+            else:  # free, or (pushed by noise) still on the route when its slow edge has left it
+                s, v = self._obs.route_pos[j], self._obs.speed[j]
+                self._futures[j] = brake_positions(s, v, ctx.accel_limit_mps2, ctx.dt_s, 1.0 - ctx.speed_noise)
+        return self._futures[j]
+
+    def _least_ends(self, j: int) -> tuple[float, float]:
+        """Where j can be at the least next step, and where it can stop at the least (a free j)."""
+        ctx = self.ctx
+        tube = self.tubes[j]
+        if tube is not None and self._step + 1 - tube.start < len(tube.lo):
+            least = self._least_future(j)
+            return float(least[0]), float(least[-1])
+        s, v, u = self._obs.route_pos[j], self._obs.speed[j], ctx.speed_noise
+        first = s + next_speed(v, -ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps, -u) * ctx.dt_s
+        return first, s + self._stop_near(v)
+
+    def _behind_one(self, i: int, j: int, a: float) -> bool:
+        """`_behind` for one acceleration, in scalars where that settles it."""
+        s1, v1 = self._one_step(i, a, self.ctx.speed_noise)
+        stop = s1 + self._stop_far(v1)
+        first, last = self._least_ends(j)
+        if stop <= first - self.spacing_m + 1e-9:
+            return True
+        if self.tubes[j] is None:
+            return s1 <= first - self.spacing_m + 1e-9 and stop <= last - self.spacing_m + 1e-9
+        return bool(self._behind(i, j, np.array([a]))[0])
+
+    def _behind(self, i: int, j: int, a: np.ndarray) -> np.ndarray:
+        """For each candidate acceleration: braking after this step, i stays a spacing behind the least
+        future of its leader j while j's rear is still on the arm (beyond that, i stopping before the line
+        cannot reach it). Against a free leader both brake at the limit, so the closest they come is the
+        next step or where they stop."""
+        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
+        b, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
+        least = self._least_future(j)
+        v1 = np.clip((obs.speed[i] + a * dt) * (1.0 + u), 0.0, vmax)
+        s1 = obs.route_pos[i] + v1 * dt
+        stops = s1 + np.array([self._stop_far(w) for w in v1])
+        ok = stops <= least[0] - self.spacing_m + 1e-9  # behind where j is next step; j never goes back
+        if ok.all():
+            return ok
+        if self.tubes[j] is None:
+            return (s1 <= least[0] - self.spacing_m + 1e-9) & (stops <= least[-1] - self.spacing_m + 1e-9)
+        rest = ~ok
+        K = max(1, int(math.ceil(float(v1[rest].max()) / (b * dt))))
+        k = np.arange(1, K + 1)
+        mine = s1[rest, None] + dt * np.cumsum(np.maximum(v1[rest, None] - k * b * dt, 0.0) * (1.0 + u), axis=1)
+        mine = np.concatenate([s1[rest, None], mine], axis=1)
+        n = max(mine.shape[1], len(least))
+        mine = np.concatenate([mine, np.repeat(mine[:, -1:], n - mine.shape[1], axis=1)], axis=1)
+        lead = _padded(least, n)
+        on_arm = lead < ctx.routes[j].box_entry_m + ctx.vehicle_length_m
+        ok[rest] = np.all(mine[:, on_arm] <= lead[on_arm] - self.spacing_m + 1e-9, axis=1)
+        return ok
+
+    def _leader_bound(self, i: int, j: int, a_p: float) -> float:
+        """The largest acceleration up to a_p that keeps i behind its leader j (-inf if none does)."""
+        lim = self.ctx.accel_limit_mps2
+        if self.tubes[j] is None:  # the next step's spacing and the stop: closed form
+            first, last = self._least_ends(j)
+            next_max = (first - self.spacing_m - self._obs.route_pos[i]) / self.ctx.dt_s
+            u = self.ctx.speed_noise
+            by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self.ctx.dt_s
+            return min(by_next, self._stop_bound(i, last - self.spacing_m), a_p)
+        grid = np.linspace(-lim, a_p, 33)
+        good = self._behind(i, j, grid)
+        if not good[0]:
+            return -math.inf
+        last = len(good) - 1 - int(np.argmax(good[::-1]))
+        if last == len(good) - 1:
+            return a_p
+        fine = np.linspace(grid[last], grid[last + 1], 17)
+        ok = self._behind(i, j, fine)
+        return float(fine[len(ok) - 1 - int(np.argmax(ok[::-1]))])
+
+    def _ahead_of_entrant(self, i: int, e: int, a: float) -> bool:
+        """After this step i can still be where entrant e, entering at its speed, can stop behind it
+        however hard i brakes from then on: at e's entry (known in single interactions; continuous flow
+        lets it in once i has passed the entry gate) i's least stop is a spacing beyond e's longest
+        stop, and i is a spacing beyond the entry. Until then i may get there at full acceleration. Both
+        brake at the limit, so the closest they come is where e enters or where they stop."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        s1, v1 = self._one_step(i, a, -u)
+        v_e = ctx.scenario.vehicles[e].entry_speed_mps
+        need_stop = ctx.entry_pos_m + self._stop_far(v_e) + self.spacing_m
+        if s1 + self._stop_near(v1) >= need_stop and s1 >= ctx.entry_pos_m + self.spacing_m:
+            return True  # going on only moves both further
+        if ctx.continuous:
+            later = _go_until(s1, v1, b, dt, ctx.v_max_mps, -u, lambda p, k: p >= ctx.entry_gate_m)
+        else:
+            later = _go_until(s1, v1, b, dt, ctx.v_max_mps, -u,
+                              lambda p, k: k >= self.entry_steps[e] - self._step - 1)
+        s_e, v_at_e = later
+        return (s_e + self._stop_near(v_at_e) >= need_stop - 1e-9
+                and s_e >= ctx.entry_pos_m + self.spacing_m - 1e-9)
+
+    # ---- a committed vehicle ---------------------------------------------------------------------------
+    def _committed_accel(self, i: int, a_p: float) -> float:
+        lim, tube = self.ctx.accel_limit_mps2, self.tubes[i]
+        k = self._step + 1 - tube.start
+        lo = tube.lo[k:]
+        ok = lambda a: self._keeps_tube(i, np.asarray(a, dtype=float), tube, k, lo)
+        quick = self._keeps_tube_quick(i, a_p, tube, k, lo)
+        if quick or quick is None and ok([a_p])[0]:
+            return a_p
+        a_min = self._least_keeping(i, tube, k, lo)
+        a_min = min(max(a_p, a_min), lim) if a_min <= lim + 1e-5 else a_min
+        if a_min <= lim and self._keeps_tube_quick(i, a_min, tube, k, lo):  # the bound settles it
+            return a_min
+        grid = np.linspace(a_p, lim, 33)
+        good = ok(grid)
+        if not good[-1]:
+            self._flag(i)
+            return lim
+        j = int(np.argmax(good))
+        fine = np.linspace(grid[j - 1], grid[j], 17)
+        return float(fine[int(np.argmax(ok(fine)))])
+
+    def _keeps_tube_quick(self, i: int, a: float, tube: Tube, k: int, lo: np.ndarray) -> bool | None:
+        """`_keeps_tube` for one acceleration without arrays where a bound settles it (None: it does not).
+        Beyond its slack the slow edge moves on no faster than full acceleration from `lo_speed`, so i,
+        from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
+        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
+        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
+        fast = obs.route_pos[i] + next_speed(obs.speed[i], a, dt, vmax, u) * dt
+        if k < len(tube.hi) and tube.hi[k] < ctx.routes[i].length_m and fast > tube.hi[k] + 1e-6:
+            return False
+        if len(lo) == 0:
+            return True
+        s1, v1 = self._one_step(i, a, -u)
+        if s1 < lo[0] - 1e-9:
+            return False
+        edge_speed = tube.lo_speed[min(k, len(tube.lo_speed) - 1)]
+        if v1 >= edge_speed - 1e-9:
+            return True
+        lag = _lag_m(v1, lim, dt, vmax) - _lag_m(edge_speed, lim, dt, vmax)
+        return True if s1 - lo[0] >= (1.0 - u) * lag + 1e-9 else None
+
+    def _least_keeping(self, i: int, tube: Tube, k: int, lo: np.ndarray) -> float:
+        """The least acceleration `_keeps_tube_quick` accepts (its position and lag bounds both rise with
+        the next speed; bisection on that speed)."""
+        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
+        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
+        s, v = obs.route_pos[i], obs.speed[i]
+        if len(lo) == 0:
+            return -lim
+        edge = tube.lo_speed[min(k, len(tube.lo_speed) - 1)]
+        room = s - lo[0] + (1.0 - u) * _lag_m(edge, lim, dt, vmax)
+        low, high = 0.0, edge
+        if room + high * dt - (1.0 - u) * _lag_m(high, lim, dt, vmax) < 1e-6:
+            need = high
+        else:
+            for _ in range(30):
+                mid = (low + high) / 2
+                low, high = (low, mid) if room + mid * dt - (1.0 - u) * _lag_m(mid, lim, dt, vmax) >= 1e-6 else (mid, high)
+            need = high
+        need = max(need + 1e-7, (lo[0] - s) / dt + 1e-7, 0.0)
+        return (need / (1.0 - u) - v) / dt
+
+    def _keeps_tube(self, i: int, a: np.ndarray, tube: Tube, k: int, lo: np.ndarray) -> np.ndarray:
+        """For each candidate acceleration: after this step at it (slowest noise), full acceleration keeps
+        i ahead of its slow edge `lo` (from the next step on); the fast edge holds by itself but for
+        noise, checked for the next step."""
+        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
+        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
+        v, s = obs.speed[i], obs.route_pos[i]
+        fast = s + np.clip((v + a * dt) * (1.0 + u), 0.0, vmax) * dt
+        edge = tube.hi[k] if k < len(tube.hi) and tube.hi[k] < ctx.routes[i].length_m else np.inf  # beyond: gone
+        ok = fast <= edge + 1e-6
+        if len(lo) == 0:
+            return ok  # the slow edge has left the route
+        v1 = np.clip((v + a * dt) * (1.0 - u), 0.0, vmax)
+        s1 = s + v1 * dt
+        ok &= s1 >= lo[0] - 1e-9
+        ahead = v1 >= tube.lo_speed[min(k, len(tube.lo_speed) - 1)] - 1e-9
+        check = ok & ~ahead  # as far and as fast as the slow edge: full acceleration stays ahead of it
+        if check.any() and len(lo) > 1:
+            m = np.arange(1, len(lo))
+            w = np.minimum(v1[check, None] + m * lim * dt, vmax) * (1.0 - u)
+            mine = s1[check, None] + dt * np.cumsum(w, axis=1)
+            ok[check] = np.all(mine >= lo[None, 1:] - 1e-9, axis=1)
+        return ok
+
+    def _commit(self, i: int) -> bool:
+        """Reserve i's tube from where it is now, if no tile of it is held then and it keeps its spacing
+        to the committed vehicles it shares a lane with."""
+        ctx, u, route = self.ctx, self.ctx.speed_noise, self.ctx.routes[i]
+        s, v, step = self._obs.route_pos[i], self._obs.speed[i], self._step
+        a, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
+        end = route.length_m + 1e-6
+        hi = np.concatenate(([s], go_positions(s, v, a, dt, vmax, u, end, compound=True)))
+        clear = self.cover[i].last_s_m
+        slow, slow_speed = slow_edge(s, v, self.cfg.commit_min_accel_mps2, dt, vmax, u, clear, end,
+                                     int(round(self.cfg.exit_slack_s / dt)))
+        if u > 0:  # the slow edge, `noise_sigmas` of the noise's spread behind (a position never goes back)
+            slow = np.maximum.accumulate(slow - self.cfg.noise_sigmas * np.concatenate(
+                ([0.0], go_spread_m(slow_speed[1:], dt, u))))
+        slow = np.concatenate(([s] * self.slack_steps, slow))
+        slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
+        brake = np.concatenate(([s], brake_positions(s, v, a, dt, 1.0 - u)))
+        n = max(len(slow), len(brake))
+        lo = np.maximum(_padded(slow, n), _padded(brake, n))
+        lo_speed = np.maximum(_padded(slow_speed, n), v)
+        tube = Tube(step, hi, lo, lo_speed)
+        cells, held = self._cells(i, tube)
+        if not self.table.is_free(*cells):
+            return False
+        for j, other in enumerate(self.tubes):
+            if other is not None and j != i and self._obs.status_codes[j] == DRIVING and not self._spaced(i, tube, j, other):
+                return False
+        self.tubes[i] = tube
+        self.table.reserve(*cells, i)
+        self.held[i] = held
+        return True
+
+    def _cells(self, i: int, tube: Tube) -> tuple[tuple[np.ndarray, np.ndarray], list]:
+        """(step, tile) cells of a tube: from the fast edge's entry to the slow edge's exit of each stretch,
+        widened by its tile's time buffer."""
+        cover = self.cover[i]
+        live = cover.s_out_m >= tube.hi[0]
+        tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+        k_in = np.searchsorted(tube.hi, s_in, side="left") - 1
+        k_out = np.minimum(np.searchsorted(tube.lo, s_out, side="left"), len(tube.lo) - 1)
+        pad = self.buffer_steps[tiles]
+        first = tube.start + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
+        last = tube.start + np.ceil(k_out + pad).astype(np.int64)
+        counts = last - first + 1
+        offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        cells = (np.repeat(first, counts) + offsets, np.repeat(tiles, counts))
+        order = np.argsort(s_out, kind="stable")
+        return cells, (s_out[order], tiles[order], first[order], last[order])
+
+    def _spaced(self, i: int, mine: Tube, j: int, theirs: Tube) -> bool:
+        """Two tubes on a shared lane keep the spacing: on the arm (and the whole route when it is the
+        same) j, already committed, is ahead; on a shared exit lane either may lead."""
+        ctx, ri, rj = self.ctx, self.ctx.routes[i], self.ctx.routes[j]
+        step = self._step
+        n = max(mine.end, theirs.end) - step + 1
+        hi_i, lo_i = mine.at(step, n, "hi"), mine.at(step, n, "lo")
+        hi_j, lo_j = theirs.at(step, n, "hi"), theirs.at(step, n, "lo")
+        both = ~np.isnan(hi_i) & ~np.isnan(lo_j)
+        if ri.origin == rj.origin:
+            on_arm = both if ri.route_id == rj.route_id else both & (lo_j - ctx.vehicle_length_m < rj.box_entry_m)
+            if np.any(hi_i[on_arm] > lo_j[on_arm] - self.spacing_m + 1e-9):
+                return False
+        if ri.destination == rj.destination and ri.origin != rj.origin:
+            xi_hi, xi_lo, xj_hi, xj_lo = hi_i - ri.box_exit_m, lo_i - ri.box_exit_m, hi_j - rj.box_exit_m, lo_j - rj.box_exit_m
+            near = both & ~np.isnan(hi_j) & ((xi_hi >= -ctx.vehicle_length_m) | (xj_hi >= -ctx.vehicle_length_m))
+            i_behind = np.all(xi_hi[near] <= xj_lo[near] - self.spacing_m + 1e-9)
+            j_behind = np.all(xj_hi[near] <= xi_lo[near] - self.spacing_m + 1e-9)
+            return bool(i_behind or j_behind)
+        return True
+
+    def _release(self, obs: Observation, driving: list[int], step: int) -> None:
+        """Give back the future cells of every stretch a committed vehicle has passed (or all of them
+        once it has left)."""
+        owner = self.table.owner
+        for i, held in enumerate(self.held):
+            if held is None:
+                continue
+            s_out, tiles, first, last = held
+            pos = obs.route_pos[i] if obs.status_codes[i] == DRIVING else math.inf
+            done = int(np.searchsorted(s_out, pos, side="left"))
+            for k in range(self.released[i], done):
+                if last[k] > step:
+                    col = owner[max(first[k], step + 1):last[k] + 1, tiles[k]]
+                    col[col == i] = -1
+            self.released[i] = done
+            if done == len(s_out):
+                self.held[i] = None
+
+    # ---- the invariant, for tests ------------------------------------------------------------------------
+    def _assert_invariant(self, obs: Observation, driving: list[int], step: int) -> None:
+        ctx = self.ctx
+        for i in driving:
+            if i in self._flagged:
+                continue
+            s, v, tube = obs.route_pos[i], obs.speed[i], self.tubes[i]
+            if tube is not None:
+                lo, hi = tube.at(step, 1, "lo")[0], tube.at(step, 1, "hi")[0]
+                if not np.isnan(lo) and not lo - 1e-6 <= s <= hi + 1e-6:
+                    raise InvariantError(f"step {step}: committed vehicle {i} at {s:.3f} m outside its tube "
+                                         f"[{lo:.3f}, {hi:.3f}]")
+            elif step > self.entry_steps[i] or not ctx.continuous:
+                line = ctx.routes[i].box_entry_m - self.cfg.stop_margin_m
+                if s + self._stop_far(v) > line + 1e-6:
+                    raise InvariantError(f"step {step}: free vehicle {i} at {s:.3f} m, {v:.3f} m/s cannot stop "
+                                         f"before {line:.3f} m")
+
+
+def _lag_m(v: float, a: float, dt: float, v_max: float) -> float:
+    """How far accelerating at a from v falls behind driving at v_max from the next step on [m]."""
+    n = int(math.ceil((v_max - v) / (a * dt) - 1e-9)) - 1
+    return dt * (n * (v_max - v) - a * dt * n * (n + 1) / 2) if n > 0 else 0.0
+
+
+def _max_speed_stopping_within(room_m: float, b: float, dt: float, scale: float) -> float:
+    """The largest speed v1 with v1 dt + stop_distance_m(v1) <= room_m (-1 if room_m < 0): for m whole
+    braking steps that is linear in v1, so try the m near the continuous answer."""
+    if room_m < -1e-6:
+        return -1.0
+    room_m, bd = max(room_m, 0.0), b * dt
+    guess = max(0.0, (-dt + math.sqrt(dt * dt + 2 * scale * room_m / b)) * b / scale)
+    best = 0.0
+    for m in range(max(0, int(guess / bd) - 2), int(guess / bd) + 3):
+        v1 = (room_m + scale * dt * bd * m * (m + 1) / 2) / (dt + scale * dt * m)
+        if m <= v1 / bd + 1e-9 and (v1 / bd < m + 1 or m == 0 and v1 < bd):
+            best = max(best, min(v1, (m + 1) * bd))
+        elif v1 / bd >= m + 1:
+            best = max(best, (m + 1) * bd - 1e-9)
+    return best
+
+
+def _go_until(s: float, v: float, a: float, dt: float, v_max: float, u: float, done) -> tuple[float, float]:
+    """Position and speed accelerating at a (executed speeds times 1 + u) until done(position, steps)."""
+    k, w0 = 0, v
+    while not done(s, k) and k < 100_000:
+        k += 1
+        w = min(min(w0 + k * a * dt, v_max) * (1.0 + u), v_max)
+        s += w * dt
+        v = w
+    return s, v
+
+
+def _padded(arr: np.ndarray, n: int) -> np.ndarray:
+    return np.concatenate([arr, np.full(n - len(arr), arr[-1])]) if len(arr) < n else arr
+
+
+def _smallest(ok, lo: float, hi: float, iters: int = 14) -> float | None:
+    """The smallest a in [lo, hi] with ok(a) for ok monotone (true above a threshold); None if none."""
+    if ok(lo):
+        return lo
+    if not ok(hi):
+        return None
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
+    return hi
+
+
+class SafetyFilter:
+    """Any driving controller behind the supervisor: it proposes, the filter keeps the invariant."""
+
+    drives = True
+
+    def __init__(self, inner: Controller, cfg: FilterConfig = FilterConfig()) -> None:
+        if not inner.drives:
+            raise ConfigError(f"controller '{inner.name}' leaves the driving to SUMO: there is nothing to filter")
+        self.inner = inner
+        self.name = inner.name + FILTER_SUFFIX
+        self.junction_type = inner.junction_type
+        self.supervisor = Supervisor(cfg)
+
+    def reset(self, context: EpisodeContext) -> None:
+        self.inner.reset(context)
+        self.supervisor.reset(context)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.supervisor.correct(obs, np.asarray(self.inner.act(obs), dtype=float))
+
+    def episode_metrics(self) -> dict[str, float]:
+        return self.supervisor.stats.metrics()
+
+
+class FilteredBatch:
+    """A batch policy (the Decision Transformer's) behind one supervisor per episode slot."""
+
+    def __init__(self, inner, cfg: FilterConfig = FilterConfig()) -> None:
+        self.inner, self.cfg = inner, cfg
+        self.supervisors: dict[int, Supervisor] = {}
+
+    def reset_slot(self, slot: int, context: EpisodeContext) -> None:
+        self.inner.reset_slot(slot, context)
+        if slot not in self.supervisors:
+            self.supervisors[slot] = Supervisor(self.cfg)
+        self.supervisors[slot].reset(context)
+
+    def act_batch(self, slots: list[int], observations: list[Observation]) -> list[np.ndarray]:
+        proposed = self.inner.act_batch(slots, observations)
+        return [self.supervisors[s].correct(o, np.asarray(p, dtype=float))
+                for s, o, p in zip(slots, observations, proposed)]
+
+    def slot_metrics(self, slot: int) -> dict[str, float]:
+        return self.supervisors[slot].stats.metrics()

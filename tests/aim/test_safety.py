@@ -1,0 +1,206 @@
+"""The safety filter: its corrections on hand-made states, and adversaries judged by both collision checks."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from aim.safety import FilterConfig, Supervisor, brake_spread_m, next_speed, stop_distance_m
+from experiments.registry import make_controller
+from experiments.simulate import SimulateJob, simulate
+from sumo_bridge.env import EnvConfig
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
+from sumo_bridge.types import DRIVING, Observation
+
+pytestmark = pytest.mark.sumo
+
+B, DT = 1.5, 0.1
+
+
+@pytest.fixture
+def world(make_env):
+    """A supervisor on the 4-way net for a hand-made scenario: (routes by origin, destination) -> context."""
+    env = make_env("four_way")
+
+    def make(pairs, noise=0.0):
+        vehicles = tuple(VehicleSpec(0.0, o, d, 10.0) for o, d in pairs)
+        env.scenario = Scenario("four_way", vehicles)
+        env.vehicle_routes = tuple(env.routes[f"{o}_to_{d}"] for o, d in pairs)
+        ctx = replace(env.context, speed_noise=noise)
+        sup = Supervisor(FilterConfig())
+        sup.reset(ctx)
+        return sup, ctx
+
+    return make
+
+
+def observe(time_s, pos, speed, status=None):
+    n = len(pos)
+    status = status or (DRIVING,) * n
+    zeros = (0.0,) * n
+    return Observation(time_s, zeros, zeros, tuple(speed), zeros, ((0.0, 0.0),) * n, tuple(pos), tuple(status))
+
+
+def test_two_vehicles_meeting_exactly_at_the_conflict_point_cross_one_after_the_other(world):
+    sup, ctx = world([("N", "S"), ("E", "W")])
+    # Both 40 m before the box at 10 m/s, both proposing full acceleration: they would meet in the middle.
+    obs = observe(0.0, [52.8, 52.8], [10.0, 10.0])
+    accel = sup.correct(obs, np.array([1.5, 1.5]))
+    committed = [t is not None for t in sup.tubes]
+    assert committed.count(True) <= 1
+    # whoever did not commit is held to a speed from which it can still stop before the line
+    for i in range(2):
+        if not committed[i]:
+            v1 = next_speed(10.0, accel[i], DT, ctx.v_max_mps, 0.0)
+            line = ctx.routes[i].box_entry_m - sup.cfg.stop_margin_m
+            assert 52.8 + v1 * DT + stop_distance_m(v1, B, DT, 1.0) <= line + 1e-9
+
+
+def blocked(sup):
+    """Every tile held at every step by someone else: no reservation can be had."""
+    sup.table.owner[:] = 99
+    return sup
+
+
+def at_stop_limit(line_m, v_mps):
+    """The position from which braking at the limit stops exactly at the line."""
+    return line_m - stop_distance_m(v_mps, B, DT, 1.0)
+
+
+def test_a_vehicle_just_able_to_stop_is_braked_at_the_limit_and_stops_at_the_line(world):
+    sup, ctx = world([("N", "S")])
+    blocked(sup)
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    s, v = at_stop_limit(line, 8.0), 8.0
+    for k in range(80):
+        accel = sup.correct(observe(k * DT, [s], [v]), np.array([1.5]))
+        braked = max(v - B * DT, 0.0)  # what full braking leaves
+        v = next_speed(v, accel[0], DT, ctx.v_max_mps, 0.0)
+        assert v == pytest.approx(braked, abs=1e-6)
+        s += v * DT
+    assert v == 0.0 and s <= line + 1e-6 and sup.stats.infeasible == 0
+
+
+def test_a_vehicle_with_room_to_spare_keeps_its_proposal(world):
+    sup, ctx = world([("N", "S")])
+    blocked(sup)
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    accel = sup.correct(observe(0.0, [at_stop_limit(line, 8.0) - 5.0], [8.0]), np.array([0.7]))
+    assert accel[0] == 0.7 and sup.stats.changed == 0
+
+
+def test_a_vehicle_just_unable_to_stop_is_counted_infeasible_and_braked(world):
+    sup, ctx = world([("N", "S")])
+    blocked(sup)
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    accel = sup.correct(observe(0.0, [at_stop_limit(line, 8.0) + 0.05], [8.0]), np.array([1.5]))
+    assert accel[0] == -1.5 and sup.stats.infeasible == 1
+
+
+def test_the_correction_is_the_least_one_at_the_noise_bound(world):
+    u = 0.02
+    sup, ctx = world([("N", "S")], noise=u)
+    blocked(sup)
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    s, v = line - 38.0, 9.0  # full acceleration would leave it unable to stop in time
+    accel = sup.correct(observe(0.0, [s], [v]), np.array([1.5]))[0]
+    assert -1.5 <= accel < 1.5
+
+    def stops(a):  # the next step at the worst end of the noise, then braking with speeds 2 % high and the spread
+        v1 = next_speed(v, a, DT, ctx.v_max_mps, u)
+        far = stop_distance_m(v1, B, DT, 1 + u) + sup.cfg.noise_sigmas * brake_spread_m(v1, B, DT, u)
+        return s + v1 * DT + far <= line + 1e-9
+
+    assert stops(accel) and not stops(accel + 1e-3)
+
+
+def test_a_free_follower_stays_behind_a_leader_that_brakes(world):
+    sup, ctx = world([("N", "S"), ("N", "E")])
+    blocked(sup)
+    # leader 7 m ahead of the follower, both at 10 m/s: the leader's braking future bounds the follower
+    obs = observe(0.0, [57.0, 50.0], [10.0, 10.0])
+    accel = sup.correct(obs, np.array([-1.5, 1.5]))
+    v1 = next_speed(10.0, accel[1], DT, ctx.v_max_mps, 0.0)
+    leader_stop = 57.0 + stop_distance_m(10.0, B, DT, 1.0)
+    assert 50.0 + v1 * DT + stop_distance_m(v1, B, DT, 1.0) <= leader_stop - sup.spacing_m + 1e-6
+    assert accel[1] < 1.5
+
+
+def test_filtering_a_controller_sumo_drives_is_refused():
+    with pytest.raises(ConfigError, match="nothing to filter"):
+        make_controller("sumo-priority+filter")
+    assert make_controller("aim+filter").name == "aim+filter"
+
+
+class BrakeThenAccelerate:
+    """An adversary: full braking for 3 s, then full acceleration for 3 s, over and over."""
+
+    name, drives, junction_type = "brake-then-accelerate", True, "priority"
+
+    def reset(self, context):
+        self.dt = context.dt_s
+
+    def act(self, obs):
+        phase = int(obs.time_s / 3.0 + 1e-9) % 2
+        return np.full(len(obs.status_codes), -1.5 if phase == 0 else 1.5)
+
+
+def run_filtered(controller, scenarios, network="four_way", vehicles=5, noise=0.0, flow=False):
+    env = EnvConfig(network=network, speed_noise=noise)
+    scen = ScenarioConfig(n_vehicles=vehicles)
+    if flow:
+        env = replace(env, max_in_area=5, admit_until_s=60.0, max_episode_s=180.0, end_on_collision=False,
+                      remove_collided=True)
+        scen = ScenarioConfig(flow_s=60.0, flow_rate_vps=0.5)
+    job = SimulateJob(controller=controller, scenarios=scenarios, env=env, scenario=scen,
+                      filter=FilterConfig(check_invariant=True))
+    episodes, _ = simulate(job, workers=1, progress=False)
+    return episodes
+
+
+@pytest.mark.parametrize("controller", ["random+filter", "uncoordinated+filter", "aim+filter"])
+@pytest.mark.parametrize("network", ["four_way", "three_way"])
+def test_adversaries_behind_the_filter_never_collide_by_either_check(controller, network):
+    ep = run_filtered(controller, 25, network)
+    assert not ep["collision"].any() and not ep["collision_sumo"].any() and not ep["collision_geometric"].any()
+    assert not ep["stuck"].any() and (ep["vehicles_left"] == 5).all()
+    assert ep["max_abs_accel_mps2"].max() <= 1.5 + 1e-6
+    assert ep["interventions"].between(0, 1).all() and ep["interventions"].notna().all()
+
+
+def test_the_unfiltered_adversaries_do_collide_on_the_same_scenarios():
+    assert run_filtered("uncoordinated", 25)["collision"].sum() > 0
+    assert run_filtered("random", 25)["collision"].sum() > 0
+
+
+def test_brake_then_accelerate_behind_the_filter_with_more_vehicles_and_noise(monkeypatch):
+    from experiments import simulate as sim
+    from aim.safety import SafetyFilter
+
+    real = sim.make_controller
+    monkeypatch.setattr(sim, "make_controller", lambda name, model=None, cfg=FilterConfig():
+                        SafetyFilter(BrakeThenAccelerate(), cfg) if name == "uncoordinated+filter" else real(name, model, cfg))
+    for vehicles, noise in ((8, 0.0), (12, 0.0), (5, 0.02)):
+        ep = run_filtered("uncoordinated+filter", 8, vehicles=vehicles, noise=noise)
+        assert not ep["collision"].any() and not ep["stuck"].any(), (vehicles, noise)
+
+
+def test_continuous_flow_behind_the_filter_serves_everyone_without_a_collision():
+    ep = run_filtered("uncoordinated+filter", 2, flow=True)
+    assert not ep["collision"].any() and not ep["stuck"].any() and (ep["vehicles_entered"] > 15).all()
+
+
+def test_without_the_filter_a_collision_in_continuous_flow_removes_its_vehicles_and_the_run_goes_on():
+    ep = run_filtered("uncoordinated", 8, flow=True)
+    hit = ep[ep["collision"]]
+    assert len(hit) and (hit["collisions"] >= 1).all() and not ep["stuck"].any()
+    assert (hit["vehicles_entered"] > 5).all() and (hit["length_s"] > 60).all()  # it went on to the end
+    assert ep["interventions"].isna().all()
+
+
+def test_random_is_the_same_run_for_the_same_scenario():
+    a = run_filtered("random", 3)
+    b = run_filtered("random", 3)
+    assert a.equals(b)
