@@ -75,6 +75,9 @@ class OptimalController:
 
     name = "optimal"
     drives = True
+    max_vehicles = 8
+    """Its schedule is solved for a known, small set of vehicles: none in continuous flow."""
+    continuous = False
     junction_type = "priority"
 
     def __init__(self, cfg: ScheduleConfig = ScheduleConfig()) -> None:

@@ -175,6 +175,9 @@ class DTController:
 
     name = "dt"
     drives = True
+    needs_model = True
+    batched = True
+    """`simulate` plays its episodes many at a time through `BatchedDT`, one forward pass for all."""
     junction_type = "priority"
 
     def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:

@@ -119,15 +119,16 @@ class EvaluateConfig:
             raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
-        from experiments.registry import CONTROLLERS, known_controller, split_filter
+        from experiments.registry import CONTROLLERS, known_controller, traits
 
         for name in self.baselines:
-            if not known_controller(name) or split_filter(name)[0] == "dt":
+            if not known_controller(name) or traits(name).needs_model:
                 raise ConfigError(f"baselines: unknown controller '{name}' (known: {', '.join(CONTROLLERS)}, each "
                                   f"also as NAME+filter)")
         for name in self.dt_controllers:
-            if name not in ("dt", "dt+filter"):
-                raise ConfigError(f"dt_controllers: unknown '{name}' (known: dt, dt+filter)")
+            if not known_controller(name) or not traits(name).needs_model:
+                raise ConfigError(f"dt_controllers: '{name}' is not a controller built from the trained model "
+                                  f"(known: dt, dt+filter)")
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from experiments.config import ExperimentConfig
+from experiments.registry import traits
 from experiments.simulate import run_chunk, write_csv_atomic
 from experiments.tables import format_table
 
@@ -200,7 +201,8 @@ def _trajectories(cfg: ExperimentConfig, controller: str, index: int, model: Pat
     from experiments.run import job
     from experiments.simulate import TRAJECTORY_COLUMNS
 
-    j = replace(job(cfg, controller, model=model if controller == "dt" else None, trajectories=True, **kw), batch=1)
+    j = replace(job(cfg, controller, model=model if traits(controller).needs_model else None, trajectories=True,
+                    **kw), batch=1)
     (_, rows), = run_chunk(j, [index])
     return pd.DataFrame(rows, columns=list(TRAJECTORY_COLUMNS))
 

@@ -31,7 +31,7 @@ import yaml
 
 from dt.dataset import write_json_atomic
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
-from experiments.registry import split_filter
+from experiments.registry import traits
 from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
 
 
@@ -192,13 +192,11 @@ def table_settings(cfg: ExperimentConfig) -> dict[str, list[str]]:
     return {t: tables[t] for t in cfg.evaluate.tables}
 
 
-def drives_under_noise(controller: str) -> bool:
-    return not controller.startswith("sumo-")
 
 
 def evaluation_name(setting: str, controller: str, share: float | None = None) -> str:
     """Name of an evaluation (and of its CSV): setting and controller, and the DT's collision share."""
-    if split_filter(controller)[0] == "dt":
+    if traits(controller).needs_model:
         return f"{setting}-{controller}-collision-{share:.2f}"
     return f"{setting}-{controller}"
 
@@ -216,10 +214,11 @@ def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]
                     stage = runner.model_stage(share)[0]
                     wanted.setdefault(name, Evaluation(name, job(cfg, dt, model=models[share], **kw), stage))
             for controller in ev.baselines:
-                if setting == "noise" and not drives_under_noise(controller):
+                t = traits(controller)
+                if setting == "noise" and not t.drives:
+                    continue  # the noise perturbs driven speeds only
+                if kw.get("vehicles", cfg.scenario.n_vehicles) > t.max_vehicles or kw.get("flow") and not t.continuous:
                     continue
-                if controller == "optimal" and (kw.get("vehicles", cfg.scenario.n_vehicles) > 8 or kw.get("flow")):
-                    continue  # its schedule is solved for a known, small set of vehicles
                 name = evaluation_name(setting, controller)
                 wanted.setdefault(name, Evaluation(name, job(cfg, controller, **kw)))
     return list(wanted.values())

@@ -21,8 +21,8 @@ import pandas as pd
 from tqdm import tqdm
 
 from experiments.process import settle_heap
-from aim.safety import FilterConfig, FilteredBatch
-from experiments.registry import make_controller, split_filter
+from aim.safety import FilterConfig
+from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
@@ -122,16 +122,12 @@ controller starts each episode afresh in `reset`."""
 def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
     """Run scenarios `indices` of the job in this process."""
     scenarios = [make_scenario(job.env.network, job.scenario, job.stream, job.seed, i) for i in indices]
-    base, filtered = split_filter(job.controller)
-    if base == "dt":
+    if traits(job.controller).batched:
         import torch
 
-        from dt.policy import BatchedDT
-
         torch.set_num_threads(job.torch_threads)
-        policy = BatchedDT(job.model_path, job.target_return, job.ensemble_age_weight)
-        if filtered:
-            policy = FilteredBatch(policy, job.filter)
+        policy = make_batch_policy(job.controller, job.model_path, job.target_return, job.ensemble_age_weight,
+                                   job.filter)
         records = run_batched(_tiled_for(job), policy, scenarios)
     else:
         key = f"{job.controller}:{job.model_path}:{job.filter}"
@@ -153,7 +149,7 @@ def _chunks(job: SimulateJob, workers: int) -> list[list[int]]:
     """Scenario indices per task. A 'dt' task is one batch: fixed by `batch`, not by the workers, so the
     episodes played together (and so the results) do not depend on the number of workers."""
     n = job.scenarios
-    size = job.batch if split_filter(job.controller)[0] == "dt" else max(1, min(25, n // (workers * 4) or 1))
+    size = job.batch if traits(job.controller).batched else max(1, min(25, n // (workers * 4) or 1))
     return [list(range(k, min(k + size, n))) for k in range(0, n, size)]
 
 

@@ -57,6 +57,12 @@ class EnvConfig:
     admit_until_s: float = 0.0
     """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
 
+    @property
+    def entry_gate_m(self) -> float:
+        """Continuous flow: a vehicle enters an arm only once the one let in before it has its front beyond
+        this route position (a car length and the gap past where it entered) [m]."""
+        return 2 * self.vehicle.length_m + INSERT_OFFSET_M + self.entry_gap_m
+
     def __post_init__(self) -> None:
         check_network(self.network)
         if self.max_in_area < 0 or self.entry_gap_m < 0 or self.admit_until_s < 0:
@@ -187,7 +193,7 @@ class IntersectionEnv:
     def _arm_clear(self, i: int) -> bool:
         """The vehicle let in before i on its arm has entered and moved a car length plus the gap on."""
         origin = self.scenario.vehicles[i].origin
-        need = 2 * self.cfg.vehicle.length_m + INSERT_OFFSET_M + self.cfg.entry_gap_m  # = context.entry_gate_m
+        need = self.cfg.entry_gate_m
         for j in range(i - 1, -1, -1):
             if self.scenario.vehicles[j].origin == origin and self.admitted_step[j] < 1 << 62:
                 return self.status[j] == LEFT or (self.status[j] == DRIVING and self.route_pos[j] >= need)
@@ -232,8 +238,7 @@ class IntersectionEnv:
         c = self.cfg
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
                               c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
-                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise,
-                              2 * c.vehicle.length_m + INSERT_OFFSET_M + c.entry_gap_m)
+                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise, c.entry_gate_m)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:

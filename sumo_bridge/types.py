@@ -112,7 +112,12 @@ class EpisodeContext:
 
 
 class Controller(Protocol):
-    """State in, accelerations out. `drives` is False for SUMO's own right-of-way baselines."""
+    """State in, accelerations out. `drives` is False for SUMO's own right-of-way baselines.
+
+    A controller may also say, as class attributes, what the experiments would otherwise infer from
+    its name: `needs_model` (it is built from a trained model), `batched` (it runs many episodes per
+    forward pass), `max_vehicles` and `continuous` (which traffic it can handle); absent, they are
+    False, False, any number and True."""
 
     name: str
     drives: bool
