@@ -145,6 +145,8 @@ class AimController:
     name = "aim"
     drives = True
     junction_type = "priority"
+    reference = True
+    config_section = "aim"
 
     def __init__(self, cfg: AimConfig = AimConfig()) -> None:
         self.cfg = cfg
@@ -276,6 +278,7 @@ class AimReplanController(AimController):
     """
 
     name = "aim-replan"
+    labels_any_state = True
 
     def reset(self, context: EpisodeContext) -> None:
         super().reset(context)
@@ -322,7 +325,7 @@ class AimReplanController(AimController):
         """The plan of accelerating from now and its cells. A vehicle that held one at the last step and
         is where it put it (to 1e-6 m and m/s) keeps that one: accelerating on from there is the same
         plan and, from now on, the same cells, up to the rounding of a cell boundary that a 1e-6 m
-        shift can move. That spares the replay and the tile mapping on most steps (2.2x faster)."""
+        shift can move. That spares the replay and the tile mapping on most steps (docs/performance.md)."""
         pos, speed = obs.route_pos[i], obs.speed[i]
         if i in last:
             plan, cells = last[i]
@@ -338,7 +341,3 @@ class AimReplanController(AimController):
         self.table.reserve(*cells, i)
         self._held[i] = (plan, cells)
         self.plans[i] = plan
-
-
-EXPERTS: dict[str, type[AimController]] = {"aim": AimController, "aim-replan": AimReplanController}
-"""The managers a dataset can be made with (`dataset.expert`), by name."""

@@ -79,6 +79,7 @@ class OptimalController:
     """Its schedule is solved for a known, small set of vehicles: none in continuous flow."""
     continuous = False
     junction_type = "priority"
+    reference = True
 
     def __init__(self, cfg: ScheduleConfig = ScheduleConfig()) -> None:
         self.cfg = cfg

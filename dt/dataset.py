@@ -11,6 +11,8 @@ Layout of a dataset folder:
         rewards.npy          (T,)      float32
         timesteps.npy        (T,)      int32     step index within the episode
         episodes.npy         (E,)      structured: offset, length, collision, source, seed, index, return
+        final_states.npy     (E, n, 6) float32   per episode: the state after its last action
+        final_status.npy     (E, n)    int8      and the status then (format 3 on)
         checksum             sha256 of the files above, in this order
 
 T counts the steps of every episode of the shard end to end; episode e is rows
@@ -31,10 +33,22 @@ from pathlib import Path
 import numpy as np
 
 from sumo_bridge.errors import SimulationError
+from sumo_bridge.types import stacked_states
 
-FORMAT_VERSION = 2
-ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes")
-SOURCES = {"aim": 0, "uncoordinated": 1, "rollout": 2}
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (2, 3)
+"""Format 2 lacks the final observations; everything else reads it as before."""
+ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes", "final_states", "final_status")
+STEP_ARRAYS = ARRAYS[:6]
+"""The arrays with one row per step (the others: one per episode)."""
+
+
+def arrays_of(version: int) -> tuple[str, ...]:
+    return ARRAYS if version >= 3 else ARRAYS[:7]
+EXPERT_SOURCE, COLLISION_SOURCE, ROLLOUT_SOURCE = "aim", "uncoordinated", "rollout"
+"""The format's names of its episode sources: the expert's (collision-free) episodes, the collision
+episodes, and DAgger's labelled rollouts, whatever controllers made them."""
+SOURCES = {EXPERT_SOURCE: 0, COLLISION_SOURCE: 1, ROLLOUT_SOURCE: 2}
 EPISODE_DTYPE = np.dtype([("offset", "<i8"), ("length", "<i4"), ("collision", "u1"), ("source", "u1"),
                           ("seed", "<i8"), ("index", "<i8"), ("return", "<f8")])
 
@@ -54,11 +68,19 @@ class ShardData:
     rewards: np.ndarray
     timesteps: np.ndarray
     episodes: np.ndarray
+    final_states: np.ndarray
+    final_status: np.ndarray
 
 
-def checksum_files(folder: Path) -> str:
+def final_arrays(observations: list) -> tuple[np.ndarray, np.ndarray]:
+    """(E, n, 6) states and (E, n) status of each episode's last observation, for a shard."""
+    return (stacked_states(observations).astype(np.float32),
+            np.array([o.status_codes for o in observations], dtype=np.int8))
+
+
+def checksum_files(folder: Path, names: tuple[str, ...] = ARRAYS) -> str:
     digest = hashlib.sha256()
-    for name in ARRAYS:
+    for name in names:
         with open(folder / f"{name}.npy", "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 digest.update(block)
@@ -85,13 +107,13 @@ def write_json_atomic(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def verify_shard(folder: Path) -> str:
+def verify_shard(folder: Path, version: int = FORMAT_VERSION) -> str:
     """The shard's checksum, after checking that every file is there and matches it."""
     if not folder.is_dir():
         raise DatasetError(f"dataset shard missing: {folder}")
     try:
         expected = (folder / "checksum").read_text().strip()
-        actual = checksum_files(folder)
+        actual = checksum_files(folder, arrays_of(version))
     except OSError as exc:
         raise DatasetError(f"dataset shard {folder} is incomplete: {exc.strerror or exc}") from exc
     if actual != expected:
@@ -113,15 +135,16 @@ class Dataset:
             self.manifest = json.loads(manifest.read_text())
         except json.JSONDecodeError as exc:
             raise DatasetError(f"{manifest} is not valid JSON: {exc}") from exc
-        if self.manifest.get("format_version") != FORMAT_VERSION:
-            raise DatasetError(f"{manifest}: format version {self.manifest.get('format_version')}, "
-                               f"this reader reads {FORMAT_VERSION}")
+        self.version = self.manifest.get("format_version")
+        if self.version not in READABLE_VERSIONS:
+            raise DatasetError(f"{manifest}: format version {self.version}, this reader reads "
+                               f"{', '.join(map(str, READABLE_VERSIONS))}")
         self.shards = [self._open_shard(entry, verify) for entry in self.manifest["shards"]]
         counts = [len(s["episodes"]) for s in self.shards]
         self._first = np.concatenate(([0], np.cumsum(counts)))
         self.n_episodes = int(self._first[-1])
         self._lengths = np.concatenate([np.asarray(s["episodes"]["length"]) for s in self.shards])
-        collision = np.concatenate([np.asarray(s["episodes"]["source"]) == SOURCES["uncoordinated"]
+        collision = np.concatenate([np.asarray(s["episodes"]["source"]) == SOURCES[COLLISION_SOURCE]
                                     for s in self.shards])
         self.used = np.ones(self.n_episodes, dtype=bool)
         if collision_episodes is not None:
@@ -134,10 +157,11 @@ class Dataset:
 
     def _open_shard(self, entry: dict, verify: bool) -> dict[str, np.ndarray]:
         folder = self.path / entry["name"]
-        if verify and verify_shard(folder) != entry["checksum"]:
+        if verify and verify_shard(folder, self.version) != entry["checksum"]:
             raise DatasetError(f"dataset shard {folder} does not match the manifest's checksum")
         try:
-            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False) for name in ARRAYS}
+            arrays = {name: np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)
+                      for name in arrays_of(self.version)}
         except (OSError, ValueError) as exc:
             raise DatasetError(f"dataset shard {folder} cannot be read: {exc}") from exc
         if len(arrays["episodes"]) != entry["episodes"]:
@@ -148,16 +172,23 @@ class Dataset:
     def _locate(self, i: int) -> tuple[dict[str, np.ndarray], np.void]:
         if not 0 <= i < self.n_episodes:
             raise IndexError(f"episode {i} out of range 0..{self.n_episodes - 1}")
-        k = int(np.searchsorted(self._first, i, side="right") - 1)
+        k = self._shard_of(i)
         shard = self.shards[k]
         return shard, shard["episodes"][i - self._first[k]]
 
+    def _shard_of(self, i: int) -> int:
+        return int(np.searchsorted(self._first, i, side="right") - 1)
+
     def episode(self, i: int) -> dict[str, np.ndarray]:
-        """Arrays of episode i (copies), plus its index row under 'meta'."""
+        """Arrays of episode i (copies), plus its index row under 'meta' and, from format 3, the state
+        and status after its last action under 'final_state' and 'final_status'."""
         shard, meta = self._locate(i)
         lo, hi = int(meta["offset"]), int(meta["offset"]) + int(meta["length"])
-        out = {name: np.array(shard[name][lo:hi]) for name in ARRAYS if name != "episodes"}
+        out = {name: np.array(shard[name][lo:hi]) for name in STEP_ARRAYS}
         out["meta"] = meta
+        if "final_states" in shard:
+            row = i - int(self._first[self._shard_of(i)])
+            out["final_state"], out["final_status"] = np.array(shard["final_states"][row]), np.array(shard["final_status"][row])
         return out
 
     def lengths(self) -> np.ndarray:
@@ -186,7 +217,7 @@ class Dataset:
             stop = min(start + k, length)
             rows = slice(offset + start, offset + stop)
             m = stop - start
-            if meta["source"] == SOURCES["rollout"]:
+            if meta["source"] == SOURCES[ROLLOUT_SOURCE]:
                 rewards = np.asarray(shard["rewards"][offset:offset + stop], dtype=np.float64)
                 out["rtg"][b, :m] = (float(meta["return"]) - np.concatenate(([0.0], np.cumsum(rewards[:-1]))))[start:]
             else:

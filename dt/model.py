@@ -43,9 +43,8 @@ class DTConfig:
     accel_limit_mps2: float = 1.5
     past_actions: bool = True
     """False: the action tokens keep their place but carry no acceleration (only their timestep), so
-    the model cannot predict an action by copying the previous one. Measured here: trained on AIM data
-    with past actions, the model reproduced braking that had begun (-1.38 against -1.43 m/s^2, teacher
-    forced) but not its onset (-0.50 against -1.46), and in closed loop it never began to brake."""
+    the model cannot predict an action by copying the previous one (a model that copies continues a
+    braking but never begins one; docs/findings.md)."""
 
     state_encoder: str = "flat"
     """How a state becomes its token. 'flat': one linear map of every slot's features at once (the
@@ -53,10 +52,7 @@ class DTConfig:
     attention blocks in which the slots of one step attend to each other (shared weights, no order
     among slots); the state token embeds their mean, and each slot's acceleration is read from the
     state token's output together with that slot's own encoding. A rule learned for one pair of slots
-    then holds for every pair. Measured with the dt_cpu budget (`intersect imitation`, 40 scenarios):
-    it imitates AIM more closely than the flat encoder (mean error 0.12 against 0.18 m/s^2, AIM's
-    braking onsets met 0.38 against 0.11) but collides more in closed loop (0.40 against 0.26 of 300
-    test scenarios)."""
+    then holds for every pair (docs/findings.md compares the two)."""
     vehicle_layers: int = 2
     vehicle_embd: int = 64
     vehicle_heads: int = 4
@@ -68,10 +64,7 @@ class DTConfig:
     """With action_horizon > 1 a rollout commands, at step t, a weighted mean of what each of the last
     H chunks predicted for step t; the prediction made `age` steps earlier weighs
     exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step).
-    Measured with dt_cpu.yaml and H = 20 (300 test scenarios, README), train seed 0: collision rate
-    0.150 at 0.3, 0.230 at 0, 0.327 with the newest chunk alone (the paper's head: 0.257); the gain
-    over the newest chunk alone is smaller with other seeds (0.253 -> 0.220, 0.340 -> 0.323). Each is
-    one run's last weights, whose rate varies as much from one checkpoint to the next (README)."""
+    docs/findings.md has how the weight was chosen."""
 
     def __post_init__(self) -> None:
         if self.action_horizon < 1:
@@ -114,9 +107,9 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
 def keep_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
     """Boolean tensor of `shape`, each element True with probability 1 - p (p rounded to 2^-15). The
     decisions are 15 bits each of 64-bit random integers, four per draw: the CPU generator draws one
-    number at a time on one core, and with one draw per element (`rand_like`) drawing the masks, the
-    attention weights' above all, was the largest single cost of a dt_cpu training step (29 % of its
-    CPU time in torch's profiler). `benchmarks/dt_dropout_speed.py` times both."""
+    number at a time on one core, so one draw per element (`rand_like`) made the masks, the attention
+    weights' above all, the largest single cost of a CPU training step (`benchmarks/dt_dropout_speed.py`
+    times both; docs/performance.md)."""
     n = math.prod(shape)
     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_()  # bits 0-62 random
     bits = words.view(torch.int16)[:n].view(shape) & ((1 << DROPOUT_BITS) - 1)

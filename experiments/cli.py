@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pandas as pd
 
-from experiments.config import check_runnable, load_experiment
+from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
+from experiments.config import ExperimentConfig, check_runnable, load_experiment
 from experiments.generate import generate
-from experiments.registry import BASELINES, CONTROLLERS, make_controller
+from experiments.registry import BASELINES, LEARNED, known_names, make_controller
 from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
 from experiments.tables import format_table, summary_table
 from networks import NETWORKS
@@ -49,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="run one controller on many scenarios, write episodes.csv")
     sim.add_argument("--network", default="four_way", help=f"one of {', '.join(NETWORKS)}")
     sim.add_argument("--controller", required=True,
-                     help=f"one of {', '.join([*CONTROLLERS, 'dt'])}; NAME+filter puts NAME behind the safety filter")
+                     help=f"one of {', '.join(known_names())}, or package.module:Class (a plug-in); "
+                          "NAME+filter puts NAME behind the safety filter")
     sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
     sim.add_argument("--speed-noise", type=float, default=0.0,
                      help="velocity noise u_max: executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step")
@@ -84,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     imi.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
     imi.add_argument("--seed", type=int, default=0, help="scenario seed")
     imi.add_argument("--stream", default="test", help="scenario stream: 'test' (default), 'train' or 'validation'")
+    exp = sub.add_parser("export", help="write a finished dataset as a Minari dataset (needs the minari extra)")
+    exp.add_argument("--dataset", type=Path, required=True, help="dataset folder (from intersect generate)")
+    exp.add_argument("--minari", required=True, metavar="ID",
+                     help="Minari dataset id, e.g. intersect/four-way-aim-v0 (written under MINARI_DATASETS_PATH)")
     run = sub.add_parser("run", help="run an experiment file end to end: generate, train, evaluate, report")
     run.add_argument("config", type=Path, help="experiment YAML file, e.g. experiments/quick.yaml")
     run.add_argument("--out", type=Path, default=None, help="results folder (default: results/<experiment name>)")
@@ -165,8 +171,9 @@ def cmd_generate(args: argparse.Namespace) -> None:
     seconds = time.perf_counter() - start
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     counts = manifest["episodes"]
-    total = counts["aim"] + counts["uncoordinated"]
-    print(f"dataset {out}: {counts['aim']} AIM + {counts['uncoordinated']} collision episodes in "
+    n_free, n_col = counts[EXPERT_SOURCE], counts[COLLISION_SOURCE]
+    total = n_free + n_col
+    print(f"dataset {out}: {n_free} {cfg.dataset.expert} + {n_col} collision episodes in "
           f"{len(manifest['shards'])} shards, {size / 1e6:.1f} MB; this run took {seconds:.1f} s "
           f"({total / seconds:.1f} episodes/s counting shards already there)")
 
@@ -203,13 +210,19 @@ def cmd_imitation(args: argparse.Namespace) -> None:
     if args.scenarios < 1:
         raise ConfigError(f"--scenarios must be >= 1, got {args.scenarios}")
     torch.set_num_threads(1)
-    make_controller("dt", args.model)  # a missing or unreadable model: one line, before SUMO starts
-    kwargs = {}
-    if args.config is not None:
-        cfg = load_experiment(args.config)
-        kwargs = {"env": cfg.env, "aim": cfg.aim, "scenario": cfg.scenario, "expert": cfg.dataset.expert}
-    report = imitation(args.model, args.scenarios, stream=args.stream, seed=args.seed, **kwargs)
+    make_controller(LEARNED, args.model)  # a missing or unreadable model: one line, before SUMO starts
+    cfg = load_experiment(args.config) if args.config is not None else ExperimentConfig()
+    report = imitation(args.model, args.scenarios, env=cfg.env, aim=cfg.aim, scenario=cfg.scenario,
+                       stream=args.stream, seed=args.seed, expert=cfg.dataset.expert)
     print(format_table(pd.DataFrame([report.row()])))
+
+
+def cmd_export(args: argparse.Namespace) -> None:
+    from experiments.export import export_minari
+
+    made = export_minari(args.dataset, args.minari)
+    print(f"Minari dataset {args.minari}: {made.total_episodes} episodes, {made.total_steps} steps, "
+          f"in {made.storage.data_path}")
 
 
 def cmd_run(args: argparse.Namespace) -> None:
@@ -224,7 +237,7 @@ def cmd_run(args: argparse.Namespace) -> None:
 
 
 COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate,
-            "train": cmd_train, "imitation": cmd_imitation}
+            "train": cmd_train, "imitation": cmd_imitation, "export": cmd_export}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -13,10 +13,12 @@ from typing import Any
 
 import yaml
 
-from aim.manager import EXPERTS, AimConfig
+from aim.manager import AimConfig
 from aim.safety import FilterConfig
 from experiments.dagger import DaggerConfig
+from experiments.registry import EXPERT, LEARNED_ROWS, TABLE_BASELINES, check_names
 from experiments.selection import SelectionConfig
+from experiments.tables import TABLES, needed_settings, needs_every_share
 from dt.model import DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
@@ -42,13 +44,13 @@ class DatasetConfig:
     episodes: int = 0
     """0: collision_free_per_combination episodes per entry combination; else this many episodes in
     all, with the same collision share (for small datasets)."""
-    expert: str = "aim"
-    """The collision-free controller of the data: 'aim' (the paper's) or 'aim-replan' (AIM rebuilt
-    from the state every step, so its actions are a function of the state)."""
+    expert: str = EXPERT
+    """The collision-free controller of the data: 'aim' (the paper's), 'aim-replan' (AIM rebuilt from
+    the state every step, so its actions are a function of the state), or any driving controller."""
 
     def __post_init__(self) -> None:
-        if self.expert not in EXPERTS:
-            raise ConfigError(f"dataset.expert must be one of {', '.join(EXPERTS)}, got '{self.expert}'")
+        check_names((self.expert,), "dataset.expert", lambda t: t.drives and not t.needs_model,
+                    "a driving controller that needs no trained model")
         if self.collision_free_per_combination < 0 or self.seed < 0:
             raise ConfigError("collision_free_per_combination and seed must be >= 0")
         if not 0 <= self.collision_share <= 10:
@@ -59,16 +61,13 @@ class DatasetConfig:
             raise ConfigError("shard_episodes and max_collision_tries must be >= 1")
 
 
-TABLES = ("I", "II", "III", "IV", "V")
-"""The paper's tables `intersect run` makes."""
-
-
 @dataclass(frozen=True)
 class EvaluateConfig:
     """What `intersect run` measures after training: the paper's tables, every controller on the same
     scenarios."""
 
-    tables: tuple[str, ...] = TABLES
+    tables: tuple[str, ...] = tuple(TABLES)
+    """The tables `intersect run` makes (`experiments.tables.TABLES`: the paper's I-V)."""
     scenarios: int = 100
     """Held-out test scenarios per table (Table II: as many drawn from the training distribution)."""
     seed: int = 0
@@ -79,10 +78,11 @@ class EvaluateConfig:
     """Table I: one Decision Transformer per share (collision episodes per AIM episode)."""
     model_share: float = 0.10
     """The share of the model used in Tables II, III and V (its model is results/<name>/model)."""
-    baselines: tuple[str, ...] = ("aim", "optimal", "sumo-priority", "sumo-allway-stop", "sumo-tls")
+    baselines: tuple[str, ...] = TABLE_BASELINES
     """Measured beside the Decision Transformer in every table (any controller, `NAME+filter` too)."""
-    dt_controllers: tuple[str, ...] = ("dt", "dt+filter")
-    """The rows of the trained model: 'dt' alone and behind the safety filter."""
+    dt_controllers: tuple[str, ...] = LEARNED_ROWS
+    """The rows of the trained model: 'dt' alone and behind the safety filter; the first one is the
+    model of Table II's groups and of the figures."""
     continuous_remove_collided: bool = True
     """Table IV: a collision takes its vehicles out and the run goes on (per-vehicle rates); else it ends
     the run."""
@@ -119,16 +119,11 @@ class EvaluateConfig:
             raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
-        from experiments.registry import CONTROLLERS, known_controller, traits
-
-        for name in self.baselines:
-            if not known_controller(name) or traits(name).needs_model:
-                raise ConfigError(f"baselines: unknown controller '{name}' (known: {', '.join(CONTROLLERS)}, each "
-                                  f"also as NAME+filter)")
-        for name in self.dt_controllers:
-            if not known_controller(name) or not traits(name).needs_model:
-                raise ConfigError(f"dt_controllers: '{name}' is not a controller built from the trained model "
-                                  f"(known: dt, dt+filter)")
+        check_names(self.baselines, "baselines", lambda t: not t.needs_model, "a controller that needs no model")
+        if not self.dt_controllers:
+            raise ConfigError("dt_controllers must name at least one controller built from the trained model")
+        check_names(self.dt_controllers, "dt_controllers", lambda t: t.needs_model,
+                    "a controller built from the trained model (dt, dt+filter)")
 
 
 @dataclass(frozen=True)
@@ -159,7 +154,7 @@ class ExperimentConfig:
 _SCALARS: dict[str, tuple[type, ...]] = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
 
 
-def _build(cls: type, data: Any, where: str) -> Any:
+def build_section(cls: type, data: Any, where: str) -> Any:
     """An instance of dataclass `cls` from a mapping, checking keys and scalar types."""
     if data is None:
         data = {}
@@ -175,7 +170,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
         kind = hints[name]
         key = f"{where}.{name}"
         if dataclasses.is_dataclass(kind):
-            values[name] = _build(kind, value, key)
+            values[name] = build_section(kind, value, key)
             continue
         if typing.get_origin(kind) is tuple:
             values[name] = _sequence(typing.get_args(kind)[0], value, key)
@@ -216,17 +211,17 @@ def load_experiment(path: Path | str) -> ExperimentConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of sections at the top level")
     data.setdefault("name", path.stem)
-    return _build(ExperimentConfig, data, str(path))
+    return build_section(ExperimentConfig, data, str(path))
 
 
 def check_runnable(cfg: ExperimentConfig) -> None:
     """What `intersect run` needs beyond a valid file: a dataset with enough collision episodes."""
     ev = cfg.evaluate
-    needed = max((*ev.collision_shares, ev.model_share) if "I" in ev.tables else (ev.model_share,))
+    needed = max((*ev.collision_shares, ev.model_share) if needs_every_share(cfg) else (ev.model_share,))
     if needed > cfg.dataset.collision_share + 1e-12:
         raise ConfigError(f"{cfg.name}: evaluate needs a collision share of {needed}, dataset.collision_share "
                           f"is {cfg.dataset.collision_share}")
-    if "IV" in ev.tables and ev.max_in_area > cfg.model.n_slots:
+    if "continuous" in needed_settings(cfg) and ev.max_in_area > cfg.model.n_slots:
         raise ConfigError(f"{cfg.name}: evaluate.max_in_area ({ev.max_in_area}) exceeds the model's "
                           f"{cfg.model.n_slots} vehicle slots")
 

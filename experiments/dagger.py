@@ -23,20 +23,19 @@ from pathlib import Path
 
 import numpy as np
 
-from aim.manager import AimConfig, AimReplanController
-from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, Dataset, DatasetError, ShardData, verify_shard,
-                        write_json_atomic, write_shard)
+from aim.manager import AimConfig
+from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, STEP_ARRAYS, Dataset, DatasetError, ShardData,
+                        final_arrays, verify_shard, write_json_atomic, write_shard)
 from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
+from experiments.registry import LABELLER, check_names, make_controller
 from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
-from sumo_bridge.types import EpisodeContext, Observation, stacked_states
+from sumo_bridge.types import Controller, EpisodeContext, Observation, stacked_states
 
-LABELLERS = {"aim-replan": AimReplanController}
-"""Experts that can label a state they did not drive to (AIM's own remembers its grants)."""
 
 
 @dataclass(frozen=True)
@@ -53,16 +52,16 @@ class DaggerConfig:
     """Constant learning rate of each round (a fresh AdamW)."""
     rollout_share: float = 0.5
     """Share of every batch drawn from the rollouts (the rest from the offline dataset)."""
-    expert: str = "aim-replan"
-    """The labeller, with the experiment's `aim:` settings."""
+    expert: str = LABELLER
+    """The labeller (a controller whose command is a function of the state alone, `labels_any_state`;
+    AIM's own remembers its grants), built with the experiment's `aim:` settings."""
     batch: int = 50
     """Rollouts played at once, one forward pass per step (one SUMO worker per batch)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.expert not in LABELLERS:
-            raise ConfigError(f"dagger.expert must be one of {', '.join(LABELLERS)} (an expert that acts on the "
-                              f"state alone), got '{self.expert}'")
+        check_names((self.expert,), "dagger.expert", lambda t: t.labels_any_state and not t.needs_model,
+                    "a controller whose command is a function of the state alone (labels_any_state)")
         for name in ("rounds", "seed"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"dagger.{name} must be >= 0, got {getattr(self, name)}")
@@ -83,7 +82,7 @@ class LabelledRollouts:
 
         self.model = BatchedDT(model_path)
         self.expert, self.aim = expert, aim
-        self.experts: dict[int, AimReplanController] = {}
+        self.experts: dict[int, Controller] = {}
         self.labels: dict[int, list[np.ndarray]] = {}
         """Per scenario index: the expert's command after each observation."""
         self._slot_scenario: dict[int, int] = {}
@@ -91,7 +90,7 @@ class LabelledRollouts:
     def reset_slot(self, slot: int, context: EpisodeContext) -> None:
         self.model.reset_slot(slot, context)
         if slot not in self.experts:
-            self.experts[slot] = LABELLERS[self.expert](self.aim)
+            self.experts[slot] = make_controller(self.expert, sections={"aim": self.aim})
         self.experts[slot].reset(context)
         self._slot_scenario[slot] = context.scenario.index
         self.labels[context.scenario.index] = []
@@ -146,15 +145,17 @@ def pack_rollouts(records: list[EpisodeRecord], labels: list[np.ndarray], target
                     target_return)
         offset += len(obs)
     return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(route_pos),
-                     np.concatenate(labels).astype(np.float32), np.concatenate(rewards), np.concatenate(steps), index)
+                     np.concatenate(labels).astype(np.float32), np.concatenate(rewards), np.concatenate(steps), index,
+                     *final_arrays([r.observations[-1] for r in records]))
 
 
 def _concat(parts: list[ShardData]) -> ShardData:
     offsets = np.cumsum([0] + [len(p.rewards) for p in parts[:-1]])
     episodes = np.concatenate([p.episodes for p in parts])
     episodes["offset"] = np.concatenate([p.episodes["offset"] + o for p, o in zip(parts, offsets)])
-    return ShardData(*(np.concatenate([getattr(p, name) for p in parts])
-                       for name in ("states", "status", "route_pos", "actions", "rewards", "timesteps")), episodes)
+    step_arrays = (np.concatenate([getattr(p, name) for p in parts]) for name in STEP_ARRAYS)
+    return ShardData(*step_arrays, episodes, np.concatenate([p.final_states for p in parts]),
+                     np.concatenate([p.final_status for p in parts]))
 
 
 def collect(model_path: Path, round_: int, cfg: DaggerConfig, env: EnvConfig, scenario: ScenarioConfig,

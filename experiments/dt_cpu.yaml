@@ -1,8 +1,6 @@
 # The CPU default: a Decision Transformer small enough to train and choose on 2 cores in about 20-25 minutes.
 # Data: 20 AIM episodes per entry combination (20,480) plus 10 % collision episodes (2,048).
-# Measured (300 test scenarios, README): collision rate 0.037, 0.077, 0.050, 0.083 (train seeds 0-3) for
-# the model and return-to-go chosen by `selection:` (0.090, 0.107, 0.043, 0.083 with two returns-to-go,
-# 0.117, 0.093, 0.057, 0.110 choosing the model alone); 0.117, 0.267, 0.320, 0.260 for the runs' last weights.
+# `selection:` chooses the model and its return-to-go among the run's iterations. Its figures: docs/results.md, docs/findings.md.
 env:
   network: four_way
 scenario:

@@ -1,14 +1,12 @@
-# The CPU default's model (without its action chunks, which came later) and offline budget
-# (dt_cpu.yaml) on data from an expert a model can recover
-# with, then DAgger rounds (experiments/dagger.py; not in the paper). Over the CPU default's budget:
-# offline 20 min, the rounds 27 min on 2 cores.
+# For learning from the model's own mistakes: the CPU default's model (without its action chunks) and
+# offline budget (dt_cpu.yaml) on data from an expert a model can recover with, then DAgger rounds
+# (experiments/dagger.py; not in the paper). Costs: docs/performance.md.
 # Expert: aim-replan (AIM rebuilt from the state every step) whose vehicles without a reservation plan
 # their stop at 0.75 m/s^2, half the limit, so a vehicle that brakes late can still stop.
 # Offline: 20 episodes per entry combination (20,480) plus 10 % collision episodes, as dt_cpu.yaml.
 # Then 4 rounds: the model drives 1,000 new scenarios, the expert labels every state it met, and the
 # model trains 600 more steps on batches half from those rollouts, half from the offline data.
-# Measured (300 test scenarios): collision rate 0.327 after the offline part, 0.253 after the rounds;
-# dt_cpu.yaml's offline model then (no chunks): 0.257. See the README.
+# Its figures against dt_cpu.yaml's: docs/findings.md.
 env:
   network: four_way
 scenario:

@@ -16,17 +16,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from aim.manager import EXPERTS, AimConfig, AimController
-from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, DatasetError, ShardData, verify_shard,
-                        write_json_atomic, write_shard)
+from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES, DatasetError,
+                        ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, resolved
 from experiments.process import settle_heap
-from experiments.registry import make_controller
+from experiments.registry import COLLISION_MAKER, make_controller
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import entry_combinations, make_scenario
-from sumo_bridge.types import stacked_states
+from sumo_bridge.types import Controller, stacked_states
 
 
 @dataclass(frozen=True)
@@ -56,7 +55,7 @@ def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[
 def plan_shards(cfg: ExperimentConfig, n_free: int, n_col: int) -> list[ShardSpec]:
     size = cfg.dataset.shard_episodes
     specs = []
-    for source, total in (("aim", n_free), ("uncoordinated", n_col)):
+    for source, total in ((EXPERT_SOURCE, n_free), (COLLISION_SOURCE, n_col)):
         for k, first in enumerate(range(0, total, size)):
             specs.append(ShardSpec(f"shard-{source}-{k:05d}", source, first, min(size, total - first)))
     return specs
@@ -77,7 +76,7 @@ def _env(cfg: ExperimentConfig) -> IntersectionEnv:
 
 def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> tuple[EpisodeRecord, int]:
     """Collision episode c: the first of its candidate scenarios in which the uncoordinated run collides."""
-    controller = make_controller("uncoordinated")
+    controller = make_controller(COLLISION_MAKER)
     tries = cfg.dataset.max_collision_tries
     for t in range(tries):
         index = c * tries + t
@@ -88,22 +87,22 @@ def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> t
     raise DatasetError(f"no collision in {tries} uncoordinated scenarios for collision episode {c}")
 
 
-_AIM: dict[tuple[str, AimConfig], AimController] = {}
-"""This process's AIM manager per expert and config: its route coverage is computed once."""
+_EXPERTS: dict[tuple, Controller] = {}
+"""This process's expert per name and config: AIM's route coverage is computed once."""
 
 
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
     """Run one shard's episodes in this process."""
     env = _env(cfg)
     controller = None
-    if spec.source == "aim":
+    if spec.source == EXPERT_SOURCE:
         key = (cfg.dataset.expert, cfg.aim)
-        if key not in _AIM:
-            _AIM[key] = EXPERTS[cfg.dataset.expert](cfg.aim)
-        controller = _AIM[key]
+        if key not in _EXPERTS:
+            _EXPERTS[key] = make_controller(cfg.dataset.expert, sections={"aim": cfg.aim})
+        controller = _EXPERTS[key]
     records = []
     for e in range(spec.first, spec.first + spec.count):
-        if spec.source == "aim":
+        if spec.source == EXPERT_SOURCE:
             scenario = make_scenario(cfg.env.network, cfg.scenario, "train", cfg.dataset.seed, e, per_combination=True)
             records.append((run_episode(env, controller, scenario), e))
         else:
@@ -115,6 +114,7 @@ def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> Sh
     """Concatenate episodes into a shard: the state before each action, the action, its reward."""
     states, status, route_pos, actions, rewards, steps = [], [], [], [], [], []
     index = np.zeros(len(records), dtype=EPISODE_DTYPE)
+    finals = [rec.observations[-1] for rec, _ in records]
     offset = 0
     for k, (rec, scenario_index) in enumerate(records):
         obs = rec.observations[:-1]
@@ -127,7 +127,7 @@ def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> Sh
         index[k] = (offset, len(obs), rec.metrics["collision"], source, seed, scenario_index, rec.metrics["return"])
         offset += len(obs)
     return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(route_pos), np.concatenate(actions),
-                     np.concatenate(rewards), np.concatenate(steps), index)
+                     np.concatenate(rewards), np.concatenate(steps), index, *final_arrays(finals))
 
 
 def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tuple[str, str, int]:
@@ -162,7 +162,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     n_free, n_col = episode_counts(cfg, episodes)
     cfg = replace(cfg, dataset=replace(cfg.dataset, out_dir=str(out)))
     full = resolved(cfg)
-    run = {"config": {k: full[k] for k in DATA_SECTIONS}, "episodes": {"aim": n_free, "uncoordinated": n_col},
+    run = {"config": {k: full[k] for k in DATA_SECTIONS}, "episodes": {EXPERT_SOURCE: n_free, COLLISION_SOURCE: n_col},
            "format_version": FORMAT_VERSION}
     run["config"]["dataset"].pop("out_dir")  # where it lives, and the file's name, are not what it is
     try:

@@ -12,8 +12,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aim.manager import EXPERTS, AimConfig
+from aim.manager import AimConfig
 from dt.policy import DTController
+from experiments.registry import EXPERT, make_controller
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import run_episode
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
@@ -65,10 +66,11 @@ class ImitationReport:
 
 def imitation(model_path: str, scenarios: int, env: EnvConfig = EnvConfig(), aim: AimConfig = AimConfig(),
               scenario: ScenarioConfig = ScenarioConfig(), stream: str = "test", seed: int = 0,
-              expert: str = "aim") -> ImitationReport:
-    """Play `scenarios` scenarios with the expert ('aim' or 'aim-replan') in this process and compare
-    the model with it step by step."""
-    return compare(EXPERTS[expert](aim), DTController(model_path), scenarios, env, scenario, stream, seed)
+              expert: str = EXPERT) -> ImitationReport:
+    """Play `scenarios` scenarios with the expert (any driving controller; AIM's built from `aim`) in this
+    process and compare the model with it step by step."""
+    expert_controller = make_controller(expert, sections={"aim": aim})
+    return compare(expert_controller, DTController(model_path), scenarios, env, scenario, stream, seed)
 
 
 def compare(expert: Controller, learner: Controller, scenarios: int, env: EnvConfig,

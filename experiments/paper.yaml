@@ -1,5 +1,5 @@
-# The paper's sizes: 500 AIM episodes for each of the 1,024 entry combinations (512,000); the paper's
-# main model adds 10 % collision episodes (51,200: 563,200 episodes). The dataset holds 20 % (102,400)
+# The paper's experiment at the paper's sizes, for a GPU (on a CPU, see docs/performance.md).
+# 500 AIM episodes for each of the 1,024 entry combinations (512,000); the paper's main model adds 10 % collision episodes (51,200: 563,200 episodes). The dataset holds 20 % (102,400)
 # so that Table I can train on 0, 5, 10 and 20 % from it.
 env:
   network: four_way

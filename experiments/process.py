@@ -7,7 +7,7 @@ import gc
 def settle_heap() -> None:
     """Move every object alive now (modules, nets, routes, coverage tables) out of the garbage
     collector's reach. Episodes allocate many small containers, and each full collection otherwise
-    rescans these tens of thousands of long-lived objects: measured 53 -> 42 us per controlled step.
-    Call after set-up; objects made later are collected as usual."""
+    rescans these tens of thousands of long-lived objects (a fifth of a controlled step's time;
+    docs/performance.md). Call after set-up; objects made later are collected as usual."""
     gc.collect()
     gc.freeze()

@@ -23,32 +23,24 @@ import json
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
 import yaml
 
-from dt.dataset import write_json_atomic
+from dt.dataset import EXPERT_SOURCE, write_json_atomic
+from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
-from experiments.registry import traits
-from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
+from experiments.plan import Evaluation, evaluations, model_stage
+from experiments.simulate import default_workers, simulate, worker_pool, write_csv_atomic
+from experiments.tables import needed_settings, needs_every_share
 
 
 def config_hash(obj) -> str:
     """Hash of plain data (dataclasses included), independent of dict order."""
     data = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else obj
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """One controller on one set of scenarios: a CSV under episodes/."""
-
-    name: str
-    job: SimulateJob
-    model_stage: str | None = None
-    """Stage name of the model a 'dt' evaluation uses."""
 
 
 class Runner:
@@ -101,11 +93,6 @@ class Runner:
             self.say(f"dataset: {time.perf_counter() - start:.1f} s")
         return folder
 
-    def model_stage(self, share: float) -> tuple[str, Path]:
-        if abs(share - self.cfg.evaluate.model_share) < 1e-12:
-            return "model", self.out / "model"
-        return f"model-collision-{share:.2f}", self.out / "models" / f"collision-{share:.2f}"
-
     def model_key(self, share: float) -> str:
         c = self.cfg
         key = {"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share}
@@ -119,12 +106,13 @@ class Runner:
         from dt.dataset import Dataset
         from experiments.dagger import train_with_dagger
 
-        stage, folder = self.model_stage(share)
+        stage, sub = model_stage(self.cfg, share)
+        folder = self.out / sub
         key = self.model_key(share)
         if self._done(stage, key, folder / "checkpoint" / "model.json"):
             return folder
         self._start(stage, key, folder)
-        n_aim = Dataset(dataset, verify=False).manifest["episodes"]["aim"]
+        n_aim = Dataset(dataset, verify=False).manifest["episodes"][EXPERT_SOURCE]
         collision_episodes = int(round(share * n_aim))
         folder.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
@@ -154,81 +142,9 @@ class Runner:
         return pd.read_csv(path)
 
 
-# ---- the evaluations of each table ------------------------------------------------------------------------
-def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network: str | None = None,
-        vehicles: int | None = None, noise: float = 0.0, model: Path | None = None,
-        trajectories: bool = False, flow: bool = False) -> SimulateJob:
-    ev = cfg.evaluate
-    env = replace(cfg.env, network=network or cfg.env.network, speed_noise=noise)
-    scenario = replace(cfg.scenario, n_vehicles=vehicles or cfg.scenario.n_vehicles)
-    scenarios = ev.scenarios
-    if flow:
-        env = replace(env, max_in_area=ev.max_in_area, admit_until_s=ev.continuous_s,
-                      max_episode_s=ev.continuous_s + 120.0, end_on_collision=not ev.continuous_remove_collided,
-                      remove_collided=ev.continuous_remove_collided)
-        scenario = replace(scenario, flow_s=ev.continuous_s, flow_rate_vps=ev.arrival_rate_vps)
-        scenarios = ev.continuous_episodes
-    return SimulateJob(controller=controller, scenarios=scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
-                       stream=stream, env=env, scenario=scenario, trajectories=trajectories,
-                       model_path=None if model is None else str(model), batch=ev.batch,
-                       target_return=ev.target_return or None, filter=cfg.filter)
-
-
-def settings(cfg: ExperimentConfig) -> dict[str, dict]:
-    """Named evaluation settings: the scenarios and perturbations every table's controllers share."""
-    n = cfg.scenario.n_vehicles
-    out = {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise},
-           "continuous": {"flow": True}}
-    other = "three_way" if cfg.env.network == "four_way" else "four_way"
-    out[f"{cfg.env.network}-3"] = {"vehicles": 3}
-    out[f"{other}-{n}"] = {"network": other}
-    return out
-
-
-def table_settings(cfg: ExperimentConfig) -> dict[str, list[str]]:
-    other = "three_way" if cfg.env.network == "four_way" else "four_way"
-    tables = {"I": ["test"], "II": ["train"], "III": ["test", "noise"], "IV": ["test", "continuous"],
-              "V": [f"{cfg.env.network}-3", f"{other}-{cfg.scenario.n_vehicles}"]}
-    return {t: tables[t] for t in cfg.evaluate.tables}
-
-
-
-
-def evaluation_name(setting: str, controller: str, share: float | None = None) -> str:
-    """Name of an evaluation (and of its CSV): setting and controller, and the DT's collision share."""
-    if traits(controller).needs_model:
-        return f"{setting}-{controller}-collision-{share:.2f}"
-    return f"{setting}-{controller}"
-
-
-def evaluations(cfg: ExperimentConfig, runner: Runner, models: dict[float, Path]) -> list[Evaluation]:
-    """Every evaluation the requested tables need, each once: the DT(s) and the baselines per setting."""
-    ev = cfg.evaluate
-    wanted: dict[str, Evaluation] = {}
-    for table, names in table_settings(cfg).items():
-        for setting in names:
-            kw = settings(cfg)[setting]
-            for share in (models if table == "I" else [ev.model_share]):
-                for dt in ev.dt_controllers:
-                    name = evaluation_name(setting, dt, share)
-                    stage = runner.model_stage(share)[0]
-                    wanted.setdefault(name, Evaluation(name, job(cfg, dt, model=models[share], **kw), stage))
-            for controller in ev.baselines:
-                t = traits(controller)
-                if setting == "noise" and not t.drives:
-                    continue  # the noise perturbs driven speeds only
-                if kw.get("vehicles", cfg.scenario.n_vehicles) > t.max_vehicles or kw.get("flow") and not t.continuous:
-                    continue
-                name = evaluation_name(setting, controller)
-                wanted.setdefault(name, Evaluation(name, job(cfg, controller, **kw)))
-    return list(wanted.values())
-
-
 def run_experiment(path: Path | str, out: Path | None = None, workers: int | None = None,
                    progress: bool = True) -> Path:
     """Run the experiment file; returns the results folder."""
-    from experiments import report
-
     cfg = load_experiment(path)
     check_runnable(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name
@@ -238,10 +154,10 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
     start = time.perf_counter()
     dataset = runner.make_dataset()
     ev = cfg.evaluate
-    shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if "I" in ev.tables else ())])
+    shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if needs_every_share(cfg) else ())])
     models = {share: runner.train_model(share, dataset) for share in shares}
     with worker_pool(runner.workers) as pool:  # the evaluations share worker processes
-        frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, runner, models)}
+        frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, needed_settings(cfg), models)}
     report.write(cfg, out, frames, models[ev.model_share], runner)
     runner.say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
     return out

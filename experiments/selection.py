@@ -1,9 +1,8 @@
 """Choosing the model among a run's iterations by driving it: closed-loop validation.
 
 A model's collision rate in SUMO moves a lot from one iteration's weights to the next while its
-training loss hardly does (the CPU default's seed-0 run, a model every 250 steps: 0.143 to 0.373 of
-the same 300 test scenarios from the 750th step on; the rates on validation scenarios follow the
-test rates, correlation 0.93). With `selection.scenarios: N` every iteration's model
+training loss hardly does, and its rate on validation scenarios follows its rate on test scenarios
+(docs/findings.md). With `selection.scenarios: N` every iteration's model
 is kept, each drives N scenarios of a stream of their own ('validation': neither the training data's
 nor the test scenarios), and the one with the lowest collision rate (ties: the shortest mean episode)
 becomes the run's model (`<run>/selected/`). Not in the paper, which uses the last weights;
@@ -18,9 +17,8 @@ more scenarios for the few that can win cost little: 6 x 400 scenarios beside 40
 With `selection.target_return_scales` each iteration's model drives the validation scenarios once
 per initial return-to-go, each a multiple of the model's default (the mean return of its training
 episodes), and a candidate is an (iteration, scale) pair: the return-to-go a rollout is asked for
-moves its collision rate about as much as the iteration does (the CPU default's seed-0 run, its
-models from the 9th on, 200 validation scenarios each: median 0.24 at the mean return, 643; 0.18 at
-550; 0.22 at 500), and no one value is best for every model. The chosen pair's return-to-go is
+moves its collision rate about as much as the iteration does, and no one value is best for every
+model (docs/findings.md). The chosen pair's return-to-go is
 saved with the run's model, so `--model RUN` rolls out with it. `[1.0]` (the default) is the paper's.
 
 Each result is recorded in `<run>/selection.json` as soon as it is measured, so an interrupted
@@ -38,6 +36,7 @@ import pandas as pd
 
 from dt.dataset import write_json_atomic
 from dt.train import copy_model
+from experiments.registry import LEARNED
 from experiments.simulate import SimulateJob, simulate, worker_pool
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
@@ -127,7 +126,7 @@ def _at(cfg: SelectionConfig, scale: float) -> str:
 def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: SelectionConfig, env: EnvConfig,
            scenario: ScenarioConfig, run: Drive) -> dict:
     target = None if scale == 1.0 else scale * default_target_return(folder)
-    job = SimulateJob(controller="dt", scenarios=scenarios, seed=seed, stream="validation", env=env,
+    job = SimulateJob(controller=LEARNED, scenarios=scenarios, seed=seed, stream="validation", env=env,
                       scenario=scenario, model_path=str(folder), batch=cfg.batch, target_return=target)
     episodes = run(job)
     return {"collision_rate": float(episodes["collision"].mean()), "mean_length_s": float(episodes["length_s"].mean())}

@@ -20,8 +20,9 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from experiments.process import settle_heap
+from aim.manager import AimConfig
 from aim.safety import FilterConfig
+from experiments.process import settle_heap
 from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
@@ -61,9 +62,11 @@ class SimulateJob:
     """The 'dt' controller's weighting of its action chunks' predictions (default: the model's)."""
     filter: FilterConfig = field(default_factory=FilterConfig)
     """The safety filter of a 'NAME+filter' controller."""
+    aim: AimConfig = field(default_factory=AimConfig)
+    """The AIM manager's settings (the experiment's `aim:` section), for controllers built from it."""
     torch_threads: int = 1
     """CPU threads for the 'dt' controller's forward passes in each process. One: the default of one
-    worker per core then leaves none idle and none oversubscribed (that ran 2x slower here), and a
+    worker per core then leaves none idle and none oversubscribed (docs/performance.md), and a
     fixed count keeps results independent of the number of workers (the sums' order depends on it)."""
 
     def __post_init__(self) -> None:
@@ -130,9 +133,9 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
                                    job.filter)
         records = run_batched(_tiled_for(job), policy, scenarios)
     else:
-        key = f"{job.controller}:{job.model_path}:{job.filter}"
+        key = f"{job.controller}:{job.model_path}:{job.filter}:{job.aim}"
         if key not in _CONTROLLERS:
-            _CONTROLLERS[key] = make_controller(job.controller, job.model_path, job.filter)
+            _CONTROLLERS[key] = make_controller(job.controller, job.model_path, job.filter, {"aim": job.aim})
         controller = _CONTROLLERS[key]
         env = _env_for(job, controller.junction_type)
         records = [run_episode(env, controller, s) for s in scenarios]

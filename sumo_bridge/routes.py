@@ -104,8 +104,8 @@ def _route_path(net, network: str, origin: str, destination: str, prefix: str) -
 
 @functools.lru_cache(maxsize=4)
 def _read_net(path: str, mtime_ns: int, size: int):
-    """A parsed net, kept for the envs of the other copies of a tiled net (parsing one of 100 copies
-    took 0.1 s, as long as the whole file): keyed by the file's path, time and size."""
+    """A parsed net, kept for the envs of the other copies of a tiled net (parsing it for one copy costs
+    as much as parsing the whole file): keyed by the file's path, time and size."""
     import sumolib  # only sumo_bridge reads nets
 
     return sumolib.net.readNet(path, withInternal=True)

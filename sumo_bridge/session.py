@@ -1,8 +1,8 @@
 """The libsumo simulation of this process: start it once, reuse it for every episode.
 
 libsumo runs one simulation per process, so parallel work means worker processes, each with one
-`SumoSession`. A session adds each episode's vehicles to the running simulation; loading a fresh
-simulation per episode measured twice as slow. Everything returned is plain data.
+`SumoSession`. A session adds each episode's vehicles to the running simulation, which is much
+cheaper than loading a fresh one per episode (docs/performance.md). Everything returned is plain data.
 """
 from __future__ import annotations
 
@@ -192,8 +192,8 @@ class SumoSession:
         """Reload the net: time 0, fresh random number generators and signals, no vehicles.
 
         SUMO's own driver and junction models carry state across episodes that even `loadState`
-        keeps (measured: the same scenario repeated three times under right-before-left took
-        36.2 s, 36.1 s and 34.6 s), so an episode they drive starts from a fresh load.
+        keeps (the same scenario repeated gives other lengths; docs/design.md), so an episode they
+        drive starts from a fresh load.
         Episodes driven from Python need only `clear`.
         """
         libsumo.simulation.load(self._command[1:])

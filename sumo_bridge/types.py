@@ -115,9 +115,12 @@ class Controller(Protocol):
     """State in, accelerations out. `drives` is False for SUMO's own right-of-way baselines.
 
     A controller may also say, as class attributes, what the experiments would otherwise infer from
-    its name: `needs_model` (it is built from a trained model), `batched` (it runs many episodes per
-    forward pass), `max_vehicles` and `continuous` (which traffic it can handle); absent, they are
-    False, False, any number and True."""
+    its name (absent, each has the default in brackets): `needs_model` (built from a trained model
+    folder) [False], `batched` (many episodes per forward pass) [False], `max_vehicles` [any],
+    `continuous` (handles continuous flow) [True], `labels_any_state` (its command is a function of the
+    state alone, so it can label states it did not drive to) [False], `reference` (compared with the
+    trained model scenario by scenario in Table II) [False], `config_section` (the experiment file's
+    section its constructor takes, e.g. 'aim') [None]."""
 
     name: str
     drives: bool

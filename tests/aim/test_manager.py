@@ -98,7 +98,7 @@ def test_replanning_aim_acts_on_the_state_alone():
 def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
     # With approach_decel_mps2 half the limit, most braking is gentle (AIM's own brakes at the limit),
     # and the manager still lets everyone through without a collision.
-    from aim.manager import EXPERTS
+    from aim.manager import AimController, AimReplanController
     from sumo_bridge.env import IntersectionEnv
     from sumo_bridge.episode import run_episode
     from sumo_bridge.scenarios import make_scenario
@@ -106,7 +106,8 @@ def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
     env = IntersectionEnv(EnvConfig(), "priority")
     hard_share = {}
     for decel in (0.0, 0.75):
-        manager = EXPERTS[controller](AimConfig(approach_decel_mps2=decel))
+        kind = {"aim": AimController, "aim-replan": AimReplanController}[controller]
+        manager = kind(AimConfig(approach_decel_mps2=decel))
         braking = []
         for index in range(20):
             record = run_episode(env, manager, make_scenario("four_way", ScenarioConfig(), "test", 5, index))

@@ -6,7 +6,7 @@ import pytest
 
 from experiments.config import load_experiment
 from experiments.generate import generate
-from tests.cli import intersect
+from tests.cli import intersect, intersect_here
 
 pytestmark = pytest.mark.sumo
 
@@ -28,6 +28,7 @@ model:
 
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("encoder", ["flat", "vehicles"])
 def test_train_then_simulate_end_to_end(tmp_path, encoder):
     cfg = tmp_path / "tiny.yaml"
@@ -62,18 +63,19 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
 
 
 def test_imitation_of_a_missing_model_is_one_line(tmp_path):
-    done = intersect("imitation", "--model", str(tmp_path / "none"), "--scenarios", "2")
+    done = intersect_here("imitation", "--model", str(tmp_path / "none"), "--scenarios", "2")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "no trained model" in done.stderr
 
 
 def test_dt_without_a_model_is_one_line(tmp_path):
-    done = intersect("simulate", "--controller", "dt", "--scenarios", "2", "--out", str(tmp_path), "--no-progress")
+    done = intersect_here("simulate", "--controller", "dt", "--scenarios", "2", "--out", str(tmp_path), "--no-progress")
     assert done.returncode == 2 and "needs --model" in done.stderr
-    done = intersect("simulate", "--controller", "dt", "--model", str(tmp_path / "none"), "--scenarios", "2",
+    done = intersect_here("simulate", "--controller", "dt", "--model", str(tmp_path / "none"), "--scenarios", "2",
                      "--out", str(tmp_path), "--no-progress")
     assert done.returncode == 2 and "no trained model" in done.stderr
 
 
+@pytest.mark.slow
 def test_a_chunk_model_commands_the_weighted_mean_of_what_its_chunks_predicted_for_the_step(tmp_path):
     import numpy as np
     import torch

@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 from dt.train import load_model
 from experiments.config import load_experiment
 from experiments.generate import generate
-from tests.cli import intersect, intersect_in_background
+from tests.cli import intersect, intersect_here, intersect_in_background
 
 pytestmark = pytest.mark.sumo
 
@@ -77,6 +77,7 @@ def test_without_a_terminal_progress_is_a_line_per_iteration_not_bar_redraws(set
     assert "\r" not in done.stdout + done.stderr
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
     cfg, data = setup
     whole, cut = tmp_path / "whole", tmp_path / "cut"
@@ -105,6 +106,7 @@ def test_resuming_with_another_config_is_refused(setup, tmp_path):
     assert done.returncode == 2 and "different config" in done.stderr and "model" in done.stderr
 
 
+@pytest.mark.slow
 def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(setup, tmp_path):
     cfg, data = setup
     short, longer = tmp_path / "short.yaml", tmp_path / "longer.yaml"
@@ -122,6 +124,7 @@ def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(
     assert len(fewer.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_a_run_from_before_a_setting_existed_resumes_when_the_setting_is_at_its_default(setup, tmp_path):
     import json
 
@@ -164,7 +167,7 @@ def test_a_model_with_action_chunks_trains_and_its_windows_reach_the_steps_ahead
 
 def test_a_missing_dataset_is_one_line(setup, tmp_path):
     cfg, _ = setup
-    done = intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "none"), "--no-progress",
+    done = intersect_here("train", "--config", str(cfg), "--dataset", str(tmp_path / "none"), "--no-progress",
                      "--out", str(tmp_path / "run"))
     assert done.returncode == 2 and "manifest.json missing" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1

@@ -1,9 +1,11 @@
-"""The `intersect` command line, run as a user would, in fresh processes."""
+"""The `intersect` command line: whole runs as a user would start them, in fresh processes; the user
+errors in this process (`cli.main`), since each is refused before any work starts."""
 from __future__ import annotations
 
 import pandas as pd
 import pytest
 
+from experiments import cli
 from experiments.simulate import EPISODE_COLUMNS, TRAJECTORY_COLUMNS
 from tests.cli import intersect
 
@@ -69,15 +71,14 @@ ERROR_CASES = {
 
 
 @pytest.mark.parametrize("case", list(ERROR_CASES))
-def test_user_errors_are_one_line_and_leave_no_output(tmp_path, case):
+def test_user_errors_are_one_line_and_leave_no_output(tmp_path, capsys, case):
     extra, message = ERROR_CASES[case]
     extra = [e(tmp_path) if callable(e) else e for e in extra]
     args = {"--controller": "uncoordinated", "--scenarios": "3", "--out": str(tmp_path / "out")}
     for key, value in zip(extra[::2], extra[1::2]):
         args[key] = value
-    done = intersect("simulate", "--no-progress", *[x for kv in args.items() for x in kv])
-    assert done.returncode == 2
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("intersect: error:") and message in lines[0], done.stderr
-    assert "Traceback" not in done.stderr
+    code = cli.main(["simulate", "--no-progress", *[x for kv in args.items() for x in kv]])
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("intersect: error:") and message in lines[0], err
     assert not list(tmp_path.rglob("episodes.csv")) and not list(tmp_path.rglob("*.tmp"))

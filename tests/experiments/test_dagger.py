@@ -31,7 +31,7 @@ def test_a_rollout_is_given_the_returns_to_go_the_model_had(tmp_path):
     n = 8
     shard = ShardData(np.zeros((n, 5, 6), np.float32), np.ones((n, 5), np.int8), np.zeros((n, 5), np.float32),
                       np.zeros((n, 5), np.float32), np.concatenate([rewards, rewards]), np.tile(np.arange(4), 2),
-                      episodes)
+                      episodes, np.zeros((2, 5, 6), np.float32), np.full((2, 5), 2, np.int8))
     digest = write_shard(shard, tmp_path / "s")
     write_json_atomic({"format_version": FORMAT_VERSION,
                        "shards": [{"name": "s", "source": "rollout", "episodes": 2, "checksum": digest}]},
@@ -62,6 +62,7 @@ def test_rollouts_made_with_other_settings_are_not_reused(tmp_path):
     assert json.loads((folder / "setting.json").read_text()) == {"dagger": {"episodes": 5}}
 
 
+@pytest.mark.slow
 @pytest.mark.sumo
 def test_labels_are_the_experts_commands_in_the_states_the_model_met(tmp_path):
     # The tiny untrained model drives; at every step the label is what a fresh aim-replan commands
@@ -95,6 +96,7 @@ def test_labels_are_the_experts_commands_in_the_states_the_model_met(tmp_path):
     assert differs > 0
 
 
+@pytest.mark.slow
 @pytest.mark.sumo
 def test_dagger_rounds_through_the_cli_and_an_interrupted_run_ends_the_same(tmp_path):
     from dataclasses import asdict

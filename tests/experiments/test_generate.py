@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.cli import intersect, intersect_in_background
+from tests.cli import intersect, intersect_here, intersect_in_background
 
 pytestmark = pytest.mark.sumo
 
@@ -34,7 +34,7 @@ def test_same_config_gives_the_same_bytes_whatever_the_workers(tmp_path, config)
         done = intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(out),
                          "--workers", str(workers), "--no-progress")
         assert done.returncode == 0, done.stderr
-        assert "16 AIM + 4 collision episodes in 5 shards" in done.stdout
+        assert "16 aim + 4 collision episodes in 5 shards" in done.stdout
         outs.append(files(out))
     assert outs[0] == outs[1]
 
@@ -91,13 +91,14 @@ def test_a_dataset_from_another_config_is_refused_and_left_alone(tmp_path, confi
     ("scenario:\n  n_vehicles: 20\n", "vehicles must be between 1 and 12"),
     ("env: [1, 2\n", "not valid YAML"),
     ("aim:\n  tile_m: -1\n", "aim.tile_m must be > 0"),
-    ("dataset:\n  expert: optimal\n", "dataset.expert must be one of aim, aim-replan"),
+    ("dataset:\n  expert: dt\n", "dataset.expert: 'dt' is not a driving controller that needs no trained model"),
+    ("dataset:\n  expert: telepathy\n", "unknown controller 'telepathy'"),
 ])
 def test_bad_experiment_files_are_one_line_errors_and_write_nothing(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
     out = tmp_path / "data"
-    done = intersect("generate", "--config", str(path), "--out", str(out), "--no-progress")
+    done = intersect_here("generate", "--config", str(path), "--out", str(out), "--no-progress")
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and str(path) in lines[0], done.stderr
@@ -105,7 +106,7 @@ def test_bad_experiment_files_are_one_line_errors_and_write_nothing(tmp_path, te
 
 
 def test_a_missing_experiment_file_is_named(tmp_path):
-    done = intersect("generate", "--config", str(tmp_path / "nope.yaml"), "--no-progress")
+    done = intersect_here("generate", "--config", str(tmp_path / "nope.yaml"), "--no-progress")
     assert done.returncode == 2 and "experiment file not found" in done.stderr
 
 
@@ -116,6 +117,7 @@ def test_every_experiment_file_in_the_repo_validates():
         load_experiment(path)
 
 
+@pytest.mark.slow
 def test_the_replanning_expert_makes_its_own_data(tmp_path):
     # Same scenarios, another expert: the AIM episodes differ, and aim-replan's crossings are quicker.
     import numpy as np

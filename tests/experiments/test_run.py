@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pandas as pd
 import pytest
 import yaml
 
+from experiments import cli
 from experiments.config import load_experiment
 from sumo_bridge.sumo_home import binary, sumo_home
 from tests.cli import intersect
@@ -20,7 +22,7 @@ EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
 TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
-        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 2, "continuous_s": 60.0}}
+        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0}}
 TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3}}
 
 
@@ -37,8 +39,8 @@ def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
     return path
 
 
-def run(config: Path, out: Path) -> subprocess.CompletedProcess:
-    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
+def run(config: Path, out: Path, plugins: Path | None = None) -> subprocess.CompletedProcess:
+    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet", pythonpath=plugins)
     assert done.returncode == 0, done.stderr
     return done
 
@@ -49,6 +51,7 @@ def test_every_experiment_file_loads_and_validates(path):
     assert cfg.name == path.stem and cfg.evaluate.tables
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
 def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
     cfg = load_experiment(path)
@@ -83,22 +86,52 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
         json.dumps(resolved["model"]))
 
 
+PLUGIN = "cautious:Cautious"
+"""The example controller of docs/controllers.md, a baseline of the quick run with no edit to the suite."""
+
+
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory):
+def quick_run(tmp_path_factory):
+    """The quick experiment at a tiny budget, with the docs' plug-in controller among its baselines. Tests
+    that run again work on a copy (`quick`), so none sees what another changed."""
+    from tests.experiments.test_plugins import write_example
+
     folder = tmp_path_factory.mktemp("quick")
-    config = tiny_copy(Path("experiments/quick.yaml"), folder, evaluate={"scenarios": 3, "batch": 3,
-                                                                         "collision_shares": [0.0, 0.1]})
+    plugins = write_example(folder / "plugins")
+    baselines = [*load_experiment("experiments/quick.yaml").evaluate.baselines, PLUGIN, PLUGIN + "+filter"]
+    config = tiny_copy(Path("experiments/quick.yaml"), folder, evaluate={
+        "scenarios": 3, "batch": 3, "collision_shares": [0.0, 0.1], "baselines": baselines})
     out = folder / "results"
-    run(config, out)
-    return config, out
+    run(config, out, plugins)
+    return config, out, plugins
 
 
+@pytest.fixture
+def quick(quick_run, tmp_path):
+    config, out, plugins = quick_run
+    copy = tmp_path / "results"
+    shutil.copytree(out, copy)
+    return config, copy, plugins
+
+
+@pytest.mark.slow
+def test_a_plugin_controller_is_a_row_of_every_table_like_a_built_in(quick_run):
+    _, out, _ = quick_run
+    for table in ("I", "III", "IV", "V"):
+        rows = set(pd.read_csv(out / f"table_{table}.csv")["controller"])
+        assert {PLUGIN, PLUGIN + "+filter"} <= rows, table
+    t1 = pd.read_csv(out / "table_I.csv").set_index("controller")
+    assert t1.loc[PLUGIN + "+filter", "collision_rate"] == 0 and t1.loc[PLUGIN + "+filter", "interventions"] > 0
+    assert len(pd.read_csv(out / "episodes" / f"test-{PLUGIN}.csv")) == 3
+
+
+@pytest.mark.slow
 def test_a_rerun_reuses_every_stage_and_gives_the_same_tables(quick, tmp_path):
-    config, out = quick
+    config, out, plugins = quick
     before = {p.name: p.read_bytes() for p in out.glob("table_*.csv")}
     model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
     stages = json.loads((out / "stages.json").read_text())
-    done = run(config, out)
+    done = run(config, out, plugins)
     assert "## This run" not in (out / "summary.md").read_text()  # nothing was made again
     assert {p.name: p.read_bytes() for p in out.glob("table_*.csv")} == before
     assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
@@ -106,14 +139,15 @@ def test_a_rerun_reuses_every_stage_and_gives_the_same_tables(quick, tmp_path):
     assert done.stdout
 
 
+@pytest.mark.slow
 def test_a_changed_evaluation_reruns_the_evaluations_only(quick, tmp_path):
-    config, out = quick
+    config, out, plugins = quick
     data = yaml.safe_load(config.read_text())
     data["evaluate"]["scenarios"] = 4
     changed = tmp_path / "quick.yaml"
     changed.write_text(yaml.safe_dump(data))
     model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
-    run(changed, out)
+    run(changed, out, plugins)
     summary = (out / "summary.md").read_text()
     assert "episodes/test-aim: 4 episodes" in summary
     assert "- dataset:" not in summary and "model: trained on" not in summary
@@ -121,16 +155,18 @@ def test_a_changed_evaluation_reruns_the_evaluations_only(quick, tmp_path):
     assert len(pd.read_csv(out / "episodes" / "test-aim.csv")) == 4
 
 
-def test_the_model_of_a_run_drives_simulate(quick, tmp_path):
-    _, out = quick
+@pytest.mark.slow
+def test_the_model_of_a_run_drives_simulate(quick_run, tmp_path):
+    _, out, _ = quick_run
     done = intersect("simulate", "--controller", "dt", "--model", str(out / "model"), "--scenarios", "2",
                      "--batch", "2", "--workers", "1", "--out", str(tmp_path / "sim"), "--no-progress")
     assert done.returncode == 0, done.stderr
     assert len(pd.read_csv(tmp_path / "sim" / "episodes.csv")) == 2
 
 
-def test_the_fcd_files_replay_the_episode_in_sumo(quick, tmp_path):
-    _, out = quick
+@pytest.mark.slow
+def test_the_fcd_files_replay_the_episode_in_sumo(quick_run, tmp_path):
+    _, out, _ = quick_run
     cfg = sorted((out / "fcd").glob("*.sumocfg"))[0]
     replay = tmp_path / "replay.xml"
     done = subprocess.run([str(binary("sumo")), "-c", cfg.name, "--fcd-output", str(replay), "--no-step-log",
@@ -166,22 +202,23 @@ def fcd_positions(path: Path) -> dict[tuple[str, str], tuple[float, float]]:
     ("model: [1, 2\n", "not valid YAML"),
     ("selection:\n  scenario: 100\n", "selection.scenario: unknown key"),
 ])
-def test_a_malformed_experiment_is_one_line_and_writes_nothing(tmp_path, content, expected):
+def test_a_malformed_experiment_is_one_line_and_writes_nothing(tmp_path, capsys, content, expected):
     path = tmp_path / "bad.yaml"
     path.write_text(content)
     out = tmp_path / "results"
-    done = intersect("run", str(path), "--out", str(out))
-    assert done.returncode == 2
-    assert expected in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert cli.main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expected in err[0], err
     assert not out.exists()
 
 
-def test_a_missing_experiment_file_is_one_line(tmp_path):
-    done = intersect("run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "results"))
-    assert done.returncode == 2 and "experiment file not found" in done.stderr
+def test_a_missing_experiment_file_is_one_line(tmp_path, capsys):
+    assert cli.main(["run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "results")]) == 2
+    assert "experiment file not found" in capsys.readouterr().err
     assert not (tmp_path / "results").exists()
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_without_redoing_finished_stages(tmp_path):
     import signal
     import time

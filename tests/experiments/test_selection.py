@@ -94,8 +94,11 @@ def test_every_iteration_is_driven_and_the_best_becomes_the_runs_model(selected,
     assert episodes["length_s"].mean() == pytest.approx(row["mean_length_s"])
 
 
-def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(selected):
-    folder, cfg, run, _ = selected
+@pytest.mark.slow
+def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(selected, tmp_path):
+    folder, cfg, original, _ = selected
+    run = tmp_path / "run"  # a copy: the other tests see the module's run as it was made
+    shutil.copytree(original, run)
     again = intersect("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
                       "--no-progress", "--workers", "1")
     assert again.returncode == 0, again.stderr
@@ -149,15 +152,15 @@ def test_a_run_that_kept_no_iterations_is_refused_by_selection(selected, tmp_pat
     assert done.stderr.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_model(selected, tmp_path):
     folder, _, original, _ = selected
     run = tmp_path / "run"
     shutil.copytree(original, run)
     first = {r["iteration"]: r for r in json.loads((run / "selection.json").read_text())["rows"]}
     final = tmp_path / "final.yaml"
-    # (the run as the tests above left it: 3 iterations, or 4 after the longer run)
-    final.write_text(CONFIG.replace("iterations: 3", f"iterations: {len(first)}")
-                     + "  finalists: 2\n  finalist_scenarios: 3\n")
+    assert sorted(first) == [1, 2, 3]  # the module's run as it was made
+    final.write_text(CONFIG + "  finalists: 2\n  finalist_scenarios: 3\n")
     done = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
                      "--no-progress", "--workers", "2")
     assert done.returncode == 0, done.stderr
@@ -186,6 +189,7 @@ def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_mod
     assert again.returncode == 0 and "selection:" in again.stdout and "finalist iteration" not in again.stdout
 
 
+@pytest.mark.slow
 def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_model(selected, tmp_path):
     folder, _, original, _ = selected
     run = tmp_path / "run"

@@ -1,0 +1,101 @@
+"""What an experiment evaluates: named settings (the scenarios and perturbations a table's rows
+share), one `SimulateJob` per controller and setting, and the names their CSVs take.
+
+`experiments.tables` says which settings each table needs, `experiments.run` runs the evaluations
+and `experiments.report` reads them back by the same names.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from experiments.registry import traits
+from experiments.simulate import SimulateJob
+
+if TYPE_CHECKING:
+    from experiments.config import ExperimentConfig
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One controller on one set of scenarios: a CSV under episodes/."""
+
+    name: str
+    job: SimulateJob
+    model_stage: str | None = None
+    """Stage name of the model a trained controller uses."""
+
+
+def other_network(cfg: ExperimentConfig) -> str:
+    return "three_way" if cfg.env.network == "four_way" else "four_way"
+
+
+def settings(cfg: ExperimentConfig) -> dict[str, dict]:
+    """Named evaluation settings: keyword arguments of `job` beyond the controller."""
+    n = cfg.scenario.n_vehicles
+    return {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise},
+            "continuous": {"flow": True}, f"{cfg.env.network}-3": {"vehicles": 3},
+            f"{other_network(cfg)}-{n}": {"network": other_network(cfg)}}
+
+
+def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network: str | None = None,
+        vehicles: int | None = None, noise: float = 0.0, model: Path | None = None,
+        trajectories: bool = False, flow: bool = False) -> SimulateJob:
+    """The simulation of `controller` in one setting, with the experiment's env, scenario, AIM and filter."""
+    ev = cfg.evaluate
+    env = replace(cfg.env, network=network or cfg.env.network, speed_noise=noise)
+    scenario = replace(cfg.scenario, n_vehicles=vehicles or cfg.scenario.n_vehicles)
+    scenarios = ev.scenarios
+    if flow:
+        env = replace(env, max_in_area=ev.max_in_area, admit_until_s=ev.continuous_s,
+                      max_episode_s=ev.continuous_s + 120.0, end_on_collision=not ev.continuous_remove_collided,
+                      remove_collided=ev.continuous_remove_collided)
+        scenario = replace(scenario, flow_s=ev.continuous_s, flow_rate_vps=ev.arrival_rate_vps)
+        scenarios = ev.continuous_episodes
+    return SimulateJob(controller=controller, scenarios=scenarios, seed=ev.seed if stream == "test" else ev.train_seed,
+                       stream=stream, env=env, scenario=scenario, trajectories=trajectories,
+                       model_path=None if model is None else str(model), batch=ev.batch,
+                       target_return=ev.target_return or None, filter=cfg.filter, aim=cfg.aim)
+
+
+def evaluation_name(setting: str, controller: str, share: float | None = None) -> str:
+    """Name of an evaluation (and of its CSV): setting and controller, and a trained model's collision share."""
+    if traits(controller).needs_model:
+        return f"{setting}-{controller}-collision-{share:.2f}"
+    return f"{setting}-{controller}"
+
+
+def model_stage(cfg: ExperimentConfig, share: float) -> tuple[str, str]:
+    """Stage name and results sub-folder of the model trained with collision share `share`."""
+    if abs(share - cfg.evaluate.model_share) < 1e-12:
+        return "model", "model"
+    return f"model-collision-{share:.2f}", f"models/collision-{share:.2f}"
+
+
+def runs_in(controller: str, kw: dict, cfg: ExperimentConfig) -> bool:
+    """Whether a baseline belongs in a setting: noise perturbs driven speeds only, and a controller
+    runs only the traffic it says it handles."""
+    t = traits(controller)
+    if "noise" in kw and not t.drives:
+        return False
+    return kw.get("vehicles", cfg.scenario.n_vehicles) <= t.max_vehicles and (t.continuous or not kw.get("flow"))
+
+
+def evaluations(cfg: ExperimentConfig, needed: dict[str, bool], models: dict[float, Path]) -> list[Evaluation]:
+    """Every evaluation of the settings in `needed` (setting -> one trained model per collision share,
+    else only evaluate.model_share's), each once: the trained model's rows and the baselines."""
+    ev = cfg.evaluate
+    wanted: dict[str, Evaluation] = {}
+    for setting, per_share in needed.items():
+        kw = settings(cfg)[setting]
+        for share in (models if per_share else [ev.model_share]):
+            for learned in ev.dt_controllers:
+                name = evaluation_name(setting, learned, share)
+                wanted.setdefault(name, Evaluation(name, job(cfg, learned, model=models[share], **kw),
+                                                   model_stage(cfg, share)[0]))
+        for controller in ev.baselines:
+            if runs_in(controller, kw, cfg):
+                name = evaluation_name(setting, controller)
+                wanted.setdefault(name, Evaluation(name, job(cfg, controller, **kw)))
+    return list(wanted.values())
