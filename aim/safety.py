@@ -756,6 +756,10 @@ class SafetyFilter:
         self.junction_type = inner.junction_type
         self.supervisor = Supervisor(cfg)
 
+    @property
+    def max_vehicles(self) -> int | None:
+        return getattr(self.inner, "max_vehicles", None)
+
     def reset(self, context: EpisodeContext) -> None:
         self.inner.reset(context)
         self.supervisor.reset(context)

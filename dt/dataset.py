@@ -49,6 +49,8 @@ EXPERT_SOURCE, COLLISION_SOURCE, ROLLOUT_SOURCE = "aim", "uncoordinated", "rollo
 """The format's names of its episode sources: the expert's (collision-free) episodes, the collision
 episodes, and DAgger's labelled rollouts, whatever controllers made them."""
 SOURCES = {EXPERT_SOURCE: 0, COLLISION_SOURCE: 1, ROLLOUT_SOURCE: 2}
+MAX_EPISODES = 10_000_000
+"""Episodes a dataset may hold (the paper's is 614,400): more is refused before any is made."""
 EPISODE_DTYPE = np.dtype([("offset", "<i8"), ("length", "<i4"), ("collision", "u1"), ("source", "u1"),
                           ("seed", "<i8"), ("index", "<i8"), ("return", "<f8")])
 
@@ -121,6 +123,23 @@ def verify_shard(folder: Path, version: int = FORMAT_VERSION) -> str:
     return actual
 
 
+MANIFEST_KEYS = {"shards": list}
+SHARD_KEYS = {"name": str, "checksum": str, "episodes": int}
+
+
+def _check_manifest(manifest: object, path: Path) -> None:
+    """The keys a reader relies on, each of its type: a damaged manifest is one line naming the key."""
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path} is damaged: not a mapping")
+    for key, kind in MANIFEST_KEYS.items():
+        if not isinstance(manifest.get(key), kind):
+            raise DatasetError(f"{path} is damaged: '{key}' missing or not a {kind.__name__}")
+    for k, entry in enumerate(manifest["shards"]):
+        for key, kind in SHARD_KEYS.items():
+            if not isinstance(entry, dict) or not isinstance(entry.get(key), kind):
+                raise DatasetError(f"{path} is damaged: shard {k} has no '{key}' ({kind.__name__})")
+
+
 class Dataset:
     """Read-only view of a finished dataset; arrays are memory-mapped, nothing is loaded up front."""
 
@@ -133,8 +152,9 @@ class Dataset:
             raise DatasetError(f"no finished dataset at {self.path} (manifest.json missing)")
         try:
             self.manifest = json.loads(manifest.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DatasetError(f"{manifest} is not valid JSON: {exc}") from exc
+        _check_manifest(self.manifest, manifest)
         self.version = self.manifest.get("format_version")
         if self.version not in READABLE_VERSIONS:
             raise DatasetError(f"{manifest}: format version {self.version}, this reader reads "

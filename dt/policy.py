@@ -182,6 +182,8 @@ class DTController:
 
     def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
         self.batch = BatchedDT(model_path, target_return)
+        self.max_vehicles = self.batch.model.cfg.n_slots
+        """Its model's vehicle slots (the class says any number: it is known once the model is)."""
 
     def reset(self, context: EpisodeContext) -> None:
         self.batch.reset_slot(0, context)

@@ -17,12 +17,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from dt.dataset import Dataset
 from dt.model import DecisionTransformer, DTConfig, state_features
 from sumo_bridge.errors import ConfigError, SimulationError
+
+
+MAX_BATCH = 65_536
+"""Windows per training batch at most: a batch is built in memory at once."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,9 @@ class TrainConfig:
         for name in ("iterations", "steps_per_iteration", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size > MAX_BATCH:
+            raise ConfigError(f"train.batch_size must be at most {MAX_BATCH:,} (a batch is built in memory), "
+                              f"got {self.batch_size:,}")
         if self.learning_rate <= 0 or self.return_scale <= 0 or self.grad_clip <= 0:
             raise ConfigError("train.learning_rate, train.return_scale and train.grad_clip must be > 0")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -263,9 +271,19 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[De
         info = json.loads(info_file.read_text())
         model = DecisionTransformer(DTConfig(**info["model"]))
         model.load_state_dict(load_file(folder / "model.safetensors"))
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        raise SimulationError(f"model at {folder} cannot be loaded: {exc}") from exc
-    return model.to(device).eval(), Normaliser.from_json(info["normaliser"]), info
+        norm = Normaliser.from_json(info["normaliser"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, RuntimeError, ConfigError,
+            SafetensorError) as exc:
+        raise SimulationError(f"model at {folder} cannot be loaded: {_first_line(exc)}") from exc
+    return model.to(device).eval(), norm, info
+
+
+def _first_line(exc: BaseException) -> str:
+    """An exception as one short line (a state-dict mismatch is pages long; a KeyError only the key)."""
+    if isinstance(exc, KeyError):
+        return f"{exc.args[0]!r} missing"
+    text = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return text if len(text) <= 200 else text[:197] + "..."
 
 
 # ---- the loop --------------------------------------------------------------------------------------------
@@ -290,7 +308,11 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     losses: list[tuple[int, int, float, float]] = []
     start_iteration = 0
     if (ck / "model.json").is_file():
-        start_iteration, losses, norm = _resume(ck, out, model, opt, sched, rng, resolved_config, data)
+        try:
+            start_iteration, losses, norm = _resume(ck, out, model, opt, sched, rng, resolved_config, data)
+        except (OSError, ValueError, KeyError, TypeError, RuntimeError, SafetensorError) as exc:
+            raise ConfigError(f"the checkpoint in {ck} is damaged ({_first_line(exc)}); remove {out} or choose "
+                              f"another --out") from exc
         last = out / "iterations" / f"{start_iteration:02d}"
         if keep_iterations and not (last / "model.json").is_file():  # stopped between checkpoint and copy
             copy_model(ck, last)

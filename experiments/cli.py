@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import argparse
-import os
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -12,10 +12,11 @@ import pandas as pd
 
 from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
 from experiments.config import ExperimentConfig, check_runnable, load_experiment
-from experiments.generate import generate
+from experiments.generate import episode_counts, generate
+from experiments.outputs import output_folder
 from experiments.registry import BASELINES, LEARNED, known_names, make_controller
-from experiments.simulate import SimulateJob, default_workers, simulate, worker_pool, write_csv_atomic
-from experiments.tables import format_table, summary_table
+from experiments.simulate import SimulateJob, default_workers, simulate, simulate_to, worker_pool, write_csv_atomic
+from experiments.tables import SUMMARY_COLUMNS, format_table, summary_table
 from networks import NETWORKS
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError, IntersectError
@@ -28,6 +29,22 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage block
         raise ConfigError(message)
 
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got '{text}'")
+    return value
+
+
+def _finite_non_negative(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got '{text}'")
+    return value
+
+
+_finite.__name__ = _finite_non_negative.__name__ = "number"  # argparse's "invalid number value: 'x'"
 
 CLI_STREAMS = ("test", "train", "validation")
 """The scenario streams a user may evaluate on (the others are the dataset's collision candidates and
@@ -53,14 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"one of {', '.join(known_names())}, or package.module:Class (a plug-in); "
                           "NAME+filter puts NAME behind the safety filter")
     sim.add_argument("--trajectories", action="store_true", help="also write trajectories.csv")
-    sim.add_argument("--speed-noise", type=float, default=0.0,
+    sim.add_argument("--speed-noise", type=_finite, default=0.0,
                      help="velocity noise u_max: executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step")
     sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
     sim.add_argument("--model", default=None, help="trained model folder, for --controller dt")
     sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
-    sim.add_argument("--target-return", type=float, default=None,
+    sim.add_argument("--target-return", type=_finite_non_negative, default=None,
                      help="initial return-to-go for --controller dt (default: mean training return)")
-    sim.add_argument("--ensemble-age-weight", type=float, default=None,
+    sim.add_argument("--ensemble-age-weight", type=_finite, default=None,
                      help="for a --controller dt model with action chunks: weight exp(W * age) of each chunk's "
                           "prediction for the step (default: the model's model.ensemble_age_weight)")
     _common(sim)
@@ -98,14 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def prepare_out_dir(path: Path) -> Path:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"cannot create output folder {path}: {exc.strerror or exc}") from exc
-    if not os.access(path, os.W_OK):
-        raise ConfigError(f"output folder {path} is not writable")
-    return path
+def workers_for(requested: int | None) -> int:
+    """The worker processes of a command: all cores by default; more than the cores is allowed (each
+    pool starts only as many as it has work for) but said, since each runs a SUMO of its own."""
+    cores = default_workers()
+    if requested is None:
+        return cores
+    if requested < 1:
+        raise ConfigError(f"--workers must be >= 1, got {requested}")
+    if requested > cores:
+        print(f"intersect: warning: --workers {requested} is more than the {cores} cores here; the extra "
+              f"SUMO processes only compete for them", file=sys.stderr)
+    return requested
 
 
 def _job(args: argparse.Namespace, network: str, controller: str, trajectories: bool = False,
@@ -128,6 +149,8 @@ def _validate(args: argparse.Namespace) -> None:
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     ScenarioConfig(n_vehicles=args.vehicles)
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"cannot use {args.out} as the output folder: it is a file")
 
 
 def cmd_simulate(args: argparse.Namespace) -> None:
@@ -135,39 +158,35 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.net_file is not None and not Path(args.net_file).is_file():
         raise ConfigError(f"net file not found: {args.net_file}")
     job = _job(args, args.network, args.controller, args.trajectories, args.net_file, args.model)
-    out = prepare_out_dir(args.out)
-    episodes, trajectories = simulate(job, args.workers or default_workers(), progress=not args.no_progress)
-    if trajectories is not None:
-        write_csv_atomic(trajectories, out / "trajectories.csv")
-    write_csv_atomic(episodes, out / "episodes.csv")
-    print(format_table(summary_table(episodes)))
+    workers = workers_for(args.workers)
+    with output_folder(args.out) as out:
+        written = simulate_to(job, out, workers, progress=not args.no_progress)
+    print(format_table(summary_table(pd.read_csv(written, usecols=list(SUMMARY_COLUMNS)))))
 
 
 def cmd_baselines(args: argparse.Namespace) -> None:
     _validate(args)
-    out = prepare_out_dir(args.out)
-    workers = args.workers or default_workers()
-    frames = []
-    with worker_pool(workers) as pool:
-        for network in NETWORKS:
-            for controller in BASELINES:
-                job = _job(args, network, controller)
-                frames.append(simulate(job, workers, progress=not args.no_progress, pool=pool)[0])
-    episodes = pd.concat(frames, ignore_index=True)
-    table = summary_table(episodes)
-    write_csv_atomic(episodes, out / "episodes.csv")
-    write_csv_atomic(table, out / "summary.csv")
+    workers = workers_for(args.workers)
+    jobs = [_job(args, network, controller) for network in NETWORKS for controller in BASELINES]
+    with output_folder(args.out) as out:
+        with worker_pool(workers) as pool:
+            frames = [simulate(job, workers, progress=not args.no_progress, pool=pool)[0] for job in jobs]
+        episodes = pd.concat(frames, ignore_index=True)
+        table = summary_table(episodes)
+        write_csv_atomic(episodes, out / "episodes.csv")
+        write_csv_atomic(table, out / "summary.csv")
     print(format_table(table))
     print(f"\nwrote {out / 'episodes.csv'} and {out / 'summary.csv'}")
 
 
 def cmd_generate(args: argparse.Namespace) -> None:
     cfg = load_experiment(args.config)
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    workers = workers_for(args.workers)
     out = args.out if args.out is not None else Path(cfg.dataset.out_dir)
+    episode_counts(cfg, args.episodes)  # a count out of range: refused before the folder is touched
     start = time.perf_counter()
-    manifest = generate(cfg, out, args.episodes, args.workers or default_workers(), progress=not args.no_progress)
+    with output_folder(out):
+        manifest = generate(cfg, out, args.episodes, workers, progress=not args.no_progress)
     seconds = time.perf_counter() - start
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     counts = manifest["episodes"]
@@ -184,15 +203,13 @@ def cmd_train(args: argparse.Namespace) -> None:
     from experiments.dagger import train_with_dagger
 
     cfg = load_experiment(args.config)
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    workers = workers_for(args.workers)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
-    out = prepare_out_dir(args.out if args.out is not None else Path("runs") / cfg.name)
     start = time.perf_counter()
-    info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
-                             {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                             workers=args.workers or default_workers(), progress=not args.no_progress,
-                             selection=cfg.selection)
+    with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out:
+        info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
+                                 {"model": asdict(cfg.model), "train": asdict(cfg.train)},
+                                 workers=workers, progress=not args.no_progress, selection=cfg.selection)
     rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
     where = out / "checkpoint"
     if "selected_iteration" in info:
@@ -228,12 +245,11 @@ def cmd_export(args: argparse.Namespace) -> None:
 def cmd_run(args: argparse.Namespace) -> None:
     from experiments.run import run_experiment
 
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    workers = workers_for(args.workers)
     cfg = load_experiment(args.config)  # validate before anything is made
     check_runnable(cfg)
-    out = prepare_out_dir(args.out if args.out is not None else Path("results") / cfg.name)
-    run_experiment(args.config, out, args.workers, progress=not args.quiet)
+    with output_folder(args.out if args.out is not None else Path("results") / cfg.name) as out:
+        run_experiment(args.config, out, workers, progress=not args.quiet)
 
 
 COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate,

@@ -6,6 +6,8 @@ the component refuses is a ConfigError naming the file, the key and what was exp
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,11 +16,14 @@ from typing import Any
 import yaml
 
 from aim.manager import AimConfig
+from dt.dataset import MAX_EPISODES
 from aim.safety import FilterConfig
 from experiments.dagger import DaggerConfig
 from experiments.registry import EXPERT, LEARNED_ROWS, TABLE_BASELINES, check_names
 from experiments.selection import SelectionConfig
+from experiments.simulate import MAX_SCENARIOS
 from experiments.tables import TABLES, needed_settings, needs_every_share
+from networks import NETWORKS
 from dt.model import DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
@@ -108,6 +113,9 @@ class EvaluateConfig:
             raise ConfigError(f"tables: unknown table '{unknown[0]}' (known: {', '.join(TABLES)})")
         if self.scenarios < 1 or self.batch < 1:
             raise ConfigError(f"scenarios and batch must be >= 1, got {self.scenarios}, {self.batch}")
+        if max(self.scenarios, self.continuous_episodes) > MAX_SCENARIOS:
+            raise ConfigError(f"scenarios must be at most {MAX_SCENARIOS:,}, got "
+                              f"{max(self.scenarios, self.continuous_episodes):,}")
         if self.seed < 0 or self.train_seed < 0:
             raise ConfigError("seed and train_seed must be >= 0")
         if not self.collision_shares or any(not 0 <= c <= 10 for c in self.collision_shares):
@@ -143,6 +151,17 @@ class ExperimentConfig:
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
+            raise ConfigError(f"name must be a plain name (letters, digits, '.', '_', '-'; it names the "
+                              f"results folder), got '{self.name}'")
+        if self.env.network in NETWORKS:
+            combinations = len(NETWORKS[self.env.network].arms) ** self.scenario.n_vehicles
+            d = self.dataset
+            total = d.episodes or round(d.collision_free_per_combination * combinations * (1 + d.collision_share))
+            if total > MAX_EPISODES:
+                raise ConfigError(f"dataset: {total:,} episodes, more than the limit of {MAX_EPISODES:,} "
+                                  f"(collision_free_per_combination x {combinations:,} entry combinations, "
+                                  f"with collision_share more)")
         if self.model.n_slots != self.scenario.n_vehicles:
             raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
                               f"({self.scenario.n_vehicles})")
@@ -178,6 +197,8 @@ def build_section(cls: type, data: Any, where: str) -> Any:
         allowed = _SCALARS[kind.__name__]
         if isinstance(value, bool) and kind is not bool or not isinstance(value, allowed):
             raise ConfigError(f"{key}: expected {kind.__name__}, got {value!r}")
+        if kind is float and not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         values[name] = float(value) if kind is float else value
     try:
         return cls(**values)
@@ -193,7 +214,26 @@ def _sequence(kind: type, value: Any, key: str) -> tuple:
     for item in value:
         if isinstance(item, bool) and kind is not bool or not isinstance(item, allowed):
             raise ConfigError(f"{key}: expected a list of {kind.__name__}, got {item!r} in it")
+        if kind is float and not math.isfinite(item):
+            raise ConfigError(f"{key}: expected a list of finite numbers, got {item!r} in it")
     return tuple(float(v) if kind is float else v for v in value)
+
+
+class _DuplicateKey(yaml.YAMLError):
+    pass
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (YAML merges it silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise _DuplicateKey(f"duplicate key '{key}' (line {key_node.start_mark.line + 1})")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def load_experiment(path: Path | str) -> ExperimentConfig:
@@ -202,7 +242,13 @@ def load_experiment(path: Path | str) -> ExperimentConfig:
     if not path.is_file():
         raise ConfigError(f"experiment file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_StrictLoader)
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (expected UTF-8 YAML)") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read experiment file {path}: {exc.strerror or exc}") from exc
+    except _DuplicateKey as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" (line {mark.line + 1})" if mark is not None else ""

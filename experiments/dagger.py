@@ -15,9 +15,7 @@ weights as one that was not interrupted.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import shutil
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,6 +26,7 @@ from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, STEP_ARRAYS, Dat
                         final_arrays, verify_shard, write_json_atomic, write_shard)
 from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
+from experiments.process import process_pool
 from experiments.registry import LABELLER, check_names, make_controller
 from experiments.selection import SelectionConfig, select_model
 from sumo_bridge.env import EnvConfig
@@ -169,8 +168,7 @@ def collect(model_path: Path, round_: int, cfg: DaggerConfig, env: EnvConfig, sc
             [scenario] * len(chunks), [aim] * len(chunks))
     if workers <= 1:
         return _concat([_collect_chunk(*a) for a in zip(*args)])
-    ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
-    with ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=ctx) as pool:
+    with process_pool(min(workers, len(chunks))) as pool:
         return _concat(list(pool.map(_collect_chunk, *args)))
 
 

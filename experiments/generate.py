@@ -7,19 +7,18 @@ only the shards that are missing.
 from __future__ import annotations
 
 import json
-import multiprocessing
 import shutil
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES, DatasetError,
-                        ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
+from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, MAX_EPISODES, SOURCES,
+                        DatasetError, ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, resolved
-from experiments.process import settle_heap
+from experiments.process import process_pool, settle_heap
 from experiments.registry import COLLISION_MAKER, make_controller
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
@@ -45,8 +44,8 @@ def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[
     n_col = int(round(n_free * d.collision_share))
     episodes = episodes if episodes is not None else (d.episodes or None)
     if episodes is not None:
-        if episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+        if not 1 <= episodes <= MAX_EPISODES:
+            raise ConfigError(f"--episodes must be at least 1 and at most {MAX_EPISODES:,}, got {episodes:,}")
         n_free = int(round(episodes / (1 + d.collision_share)))
         n_col = episodes - n_free
     return n_free, n_col
@@ -144,7 +143,13 @@ def _lock(cfg_data: dict, out: Path) -> None:
     lock = out / "run.json"
     cfg_data = json.loads(json.dumps(cfg_data))  # as it reads back: lists, not tuples
     if lock.is_file():
-        previous = json.loads(lock.read_text())
+        try:
+            previous = json.loads(lock.read_text())
+        except ValueError:
+            previous = None
+        if not isinstance(previous, dict) or not isinstance(previous.get("config"), dict):
+            raise DatasetError(f"{lock} is damaged (not the record of a dataset); remove {out} or choose "
+                               f"another --out")
         # earlier versions recorded other sections too (selection): only the data's are compared
         previous["config"] = {k: v for k, v in previous.get("config", {}).items() if k in DATA_SECTIONS}
         if previous != cfg_data:
@@ -180,8 +185,7 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
             done[name] = digest
             bar.update(count)
     else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo) or 1), mp_context=ctx) as pool:
+        with process_pool(min(workers, len(todo) or 1)) as pool:
             pending = {pool.submit(_make_and_write, cfg, spec, str(out)) for spec in todo}
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)

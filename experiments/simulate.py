@@ -6,8 +6,8 @@ scenario order, so the tables do not depend on the number of workers.
 """
 from __future__ import annotations
 
+import collections
 import math
-import multiprocessing
 import os
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from aim.manager import AimConfig
 from aim.safety import FilterConfig
-from experiments.process import settle_heap
+from experiments.process import process_pool, settle_heap
 from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
@@ -31,6 +31,8 @@ from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import DRIVING, Controller
 
+MAX_SCENARIOS = 10_000_000
+"""Scenarios one simulation may ask for: more is refused before any runs."""
 EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
                    "collision", "collision_sumo", "collision_geometric", "collisions", "mean_delay_s", "stuck",
                    "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2", "interventions",
@@ -70,9 +72,14 @@ class SimulateJob:
     fixed count keeps results independent of the number of workers (the sums' order depends on it)."""
 
     def __post_init__(self) -> None:
-        make_controller(self.controller, self.model_path)
-        if self.scenarios < 1:
-            raise ConfigError(f"scenarios must be >= 1, got {self.scenarios}")
+        controller = make_controller(self.controller, self.model_path)
+        limit = getattr(controller, "max_vehicles", None)
+        if limit is not None and self.scenario.n_vehicles > limit:
+            has = f" (the model at {self.model_path} has {limit} vehicle slots)" if self.model_path else ""
+            raise ConfigError(f"controller '{self.controller}' drives at most {limit} vehicles{has}, "
+                              f"got {self.scenario.n_vehicles}")
+        if not 1 <= self.scenarios <= MAX_SCENARIOS:
+            raise ConfigError(f"scenarios must be at least 1 and at most {MAX_SCENARIOS:,}, got {self.scenarios:,}")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.ensemble_age_weight is not None and not math.isfinite(self.ensemble_age_weight):
@@ -148,12 +155,13 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
     return out
 
 
-def _chunks(job: SimulateJob, workers: int) -> list[list[int]]:
-    """Scenario indices per task. A 'dt' task is one batch: fixed by `batch`, not by the workers, so the
-    episodes played together (and so the results) do not depend on the number of workers."""
+def _chunks(job: SimulateJob, workers: int) -> tuple[int, Iterator[list[int]]]:
+    """How many tasks, and the scenario indices of each, made as they are needed. A 'dt' task is one
+    batch: fixed by `batch`, not by the workers, so the episodes played together (and so the results)
+    do not depend on the number of workers."""
     n = job.scenarios
     size = job.batch if traits(job.controller).batched else max(1, min(25, n // (workers * 4) or 1))
-    return [list(range(k, min(k + size, n))) for k in range(0, n, size)]
+    return -(-n // size), (list(range(k, min(k + size, n))) for k in range(0, n, size))
 
 
 def default_workers() -> int:
@@ -170,36 +178,40 @@ def worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
     if workers == 1:
         yield None
         return
-    with _spawned(workers) as pool:
+    with process_pool(workers) as pool:
         yield pool
 
 
-def _spawned(workers: int) -> ProcessPoolExecutor:
-    ctx = multiprocessing.get_context("spawn")  # a forked child would inherit the parent's libsumo
-    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+def stream(job: SimulateJob, workers: int = 1, progress: bool = True,
+           pool: ProcessPoolExecutor | None = None) -> Iterator[list[tuple[dict, list[tuple]]]]:
+    """Each task's (episode row, trajectory rows) in scenario order, as they are done. At most a few
+    tasks per worker are queued at a time, so memory does not grow with the number of scenarios. With
+    `pool` (from `worker_pool(workers)`) they run in its processes instead of ones started here."""
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    n_tasks, chunks = _chunks(job, workers)
+    # disable=None: a bar on a terminal only; written to a log it would be thousands of redraws
+    bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}",
+               disable=None if progress else True, leave=False)
+    try:
+        if pool is not None:
+            yield from _in_order(pool, job, chunks, bar, 2 * workers)
+        elif workers == 1:
+            for chunk in chunks:
+                part = run_chunk(job, chunk)
+                bar.update(len(part))
+                yield part
+        else:
+            with process_pool(min(workers, n_tasks)) as own:
+                yield from _in_order(own, job, chunks, bar, 2 * workers)
+    finally:
+        bar.close()
 
 
 def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
              pool: ProcessPoolExecutor | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
-    """Episodes table (one row per scenario) and, if asked, the trajectories table. With `pool` (from
-    `worker_pool(workers)`) the scenarios run in its processes instead of ones started for this call."""
-    if workers < 1:
-        raise ConfigError(f"workers must be >= 1, got {workers}")
-    chunks = _chunks(job, workers)
-    # disable=None: a bar on a terminal only; written to a log it would be thousands of redraws
-    bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}",
-               disable=None if progress else True, leave=False)
-    results: list[tuple[dict, list[tuple]]] = []
-    if pool is not None:
-        results = _run_on(pool, job, chunks, bar)
-    elif workers == 1:
-        for chunk in chunks:
-            results.extend(run_chunk(job, chunk))
-            bar.update(len(chunk))
-    else:
-        with _spawned(min(workers, len(chunks))) as own:
-            results = _run_on(own, job, chunks, bar)
-    bar.close()
+    """Episodes table (one row per scenario) and, if asked, the trajectories table."""
+    results = [r for part in stream(job, workers, progress, pool) for r in part]
     episodes = pd.DataFrame([r for r, _ in results], columns=list(EPISODE_COLUMNS))
     trajectories = None
     if job.trajectories:
@@ -207,15 +219,52 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
     return episodes, trajectories
 
 
-def _run_on(pool: ProcessPoolExecutor, job: SimulateJob, chunks: list[list[int]], bar: tqdm) -> list:
-    results: list[tuple[dict, list[tuple]]] = []
+def simulate_to(job: SimulateJob, folder: Path, workers: int = 1, progress: bool = True) -> Path:
+    """The job's episodes.csv (and trajectories.csv) in `folder`, written as the episodes finish: the
+    same bytes as `simulate`'s tables written whole, in memory that does not grow with the scenarios.
+    Each file is written under a temporary name and renamed at the end; returns episodes.csv."""
+    names = {"episodes": (folder / "episodes.csv", EPISODE_COLUMNS)}
+    if job.trajectories:
+        names["trajectories"] = (folder / "trajectories.csv", TRAJECTORY_COLUMNS)
+    tmp = {k: path.with_name(f".{path.name}.tmp") for k, (path, _) in names.items()}
+    files = {k: open(t, "w", newline="") for k, t in tmp.items()}
     try:
-        for part in pool.map(run_chunk, [job] * len(chunks), chunks):
-            results.extend(part)
+        first = True
+        for part in stream(job, workers, progress):
+            rows = {"episodes": [r for r, _ in part], "trajectories": [row for _, t in part for row in t]}
+            for k, fh in files.items():
+                pd.DataFrame(rows[k], columns=list(names[k][1])).to_csv(fh, header=first, index=False)
+            first = False
+        for k, fh in files.items():
+            fh.close()
+            os.replace(tmp[k], names[k][0])
+    finally:
+        for k, fh in files.items():
+            fh.close()
+            tmp[k].unlink(missing_ok=True)
+    return names["episodes"][0]
+
+
+def _in_order(pool: ProcessPoolExecutor, job: SimulateJob, chunks: Iterator[list[int]], bar: tqdm,
+              ahead: int) -> Iterator[list[tuple[dict, list[tuple]]]]:
+    """The tasks' results in order, with at most `ahead` tasks submitted and not yet taken."""
+    queued: collections.deque = collections.deque()
+    try:
+        for chunk in chunks:
+            queued.append(pool.submit(run_chunk, job, chunk))
+            if len(queued) >= ahead:
+                part = queued.popleft().result()
+                bar.update(len(part))
+                yield part
+        while queued:
+            part = queued.popleft().result()
             bar.update(len(part))
+            yield part
     except BrokenProcessPool as exc:
         raise SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why") from exc
-    return results
+    finally:
+        for future in queued:
+            future.cancel()
 
 
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> None:

@@ -19,6 +19,11 @@ if TYPE_CHECKING:
     from experiments.config import ExperimentConfig
 
 
+SUMMARY_COLUMNS = ("network", "controller", "return", "length_s", "collision", "mean_delay_s", "stuck",
+                   "max_abs_accel_mps2", "interventions")
+"""The episode columns `summary_table` reads."""
+
+
 def summary_table(episodes: pd.DataFrame) -> pd.DataFrame:
     """Per network and controller: means over scenarios, collision and stuck rates, and a filtered
     controller's interventions (empty for the others)."""

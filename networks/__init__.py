@@ -1,6 +1,7 @@
 """Plain-XML sources of the intersections, and what a user needs to know of their layout.
 
-The nets are built from these sources by `sumo_bridge.netbuild`, into `networks/build/`.
+The nets are built from these sources by `sumo_bridge.netbuild`, into the user's cache folder
+(`$INTERSECT_CACHE_DIR`, else `~/.cache/intersect/networks`).
 """
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
 """A Gymnasium view of the intersection: fixed vehicle slots, one Box action of accelerations.
 
-Registered as `ENV_ID`; `env_spec` gives the spec of one setting with plain-data kwargs, which is what
-an exported dataset records (`intersect export`) and `gymnasium.make` rebuilds.
+Registered as `ENV_ID` when this module is imported (`gymnasium.make("sumo_bridge.gym_env:" + ENV_ID)`
+imports it first); `env_spec` gives the spec of one setting with plain-data kwargs, which is what an
+exported dataset records (`intersect export`) and `gymnasium.make` rebuilds. libsumo runs one
+simulation per process: several environments need `gymnasium.vector.AsyncVectorEnv` (context "spawn").
 """
 from __future__ import annotations
 
@@ -47,14 +49,25 @@ class IntersectionGymEnv(gym.Env):
     def _to_array(self, obs: Observation) -> np.ndarray:
         return observation_array(obs.state, obs.status, self.observation_space)
 
+    def _check_current(self) -> None:
+        if not self.env.session.is_current:
+            raise RuntimeError("another intersection simulation has replaced this environment's in this process "
+                               "(libsumo runs one per process); for several environments use "
+                               "gymnasium.vector.AsyncVectorEnv, which gives each its own process")
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        self._check_current()
         super().reset(seed=seed)
         scenario = sample_scenario(self.env.cfg.network, self.scenario_cfg, self.np_random)
         obs = self.env.reset(scenario, drive=True)
         return self._to_array(obs), {"time_s": obs.time_s}
 
     def step(self, action: np.ndarray):
-        result = self.env.step(np.asarray(action, dtype=float))
+        self._check_current()
+        action = np.asarray(action, dtype=float)
+        if action.shape != self.action_space.shape or not np.isfinite(action).all():
+            raise ValueError(f"action must be {self.action_space.shape[0]} finite accelerations, got {action!r}")
+        result = self.env.step(action)
         info = {"time_s": result.obs.time_s, "collided": result.collided}
         return self._to_array(result.obs), float(result.reward), result.terminated, result.truncated, info
 

@@ -35,7 +35,15 @@ NETCONVERT_OPTIONS: tuple[str, ...] = (
     "--tls.default-type", "actuated",
 )
 
-DEFAULT_CACHE_DIR = SOURCES_DIR / "build"
+CACHE_ENV = "INTERSECT_CACHE_DIR"
+
+
+def default_cache_dir() -> Path:
+    """Where built nets are kept: $INTERSECT_CACHE_DIR, else the user's cache folder ($XDG_CACHE_HOME,
+    or ~/.cache) under intersect/networks, so that an installed, read-only suite still works."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "intersect" / "networks"
 TILE_SPACING_M = 500.0
 """Distance between the centres of neighbouring copies in a tiled net [m]."""
 
@@ -126,13 +134,17 @@ def net_file(network: str, junction_type: str = "priority", cache_dir: Path | No
     With `copies` > 1 the net holds that many disjoint copies of the intersection, ids prefixed by
     `copy_prefix`, centred at `copy_offset_m`: one simulation then runs that many episodes at once.
     """
-    cache = DEFAULT_CACHE_DIR if cache_dir is None else cache_dir
+    cache = default_cache_dir() if cache_dir is None else cache_dir
     tag = "" if copies == 1 else f"x{copies}."
     target = cache / f"{network}.{junction_type}.{tag}{build_key(network, junction_type, copies)}.net.xml"
     if target.is_file():
         return target
-    cache.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=cache, prefix=f".{target.name}.", suffix=".tmp")
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=cache, prefix=f".{target.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise NetworkError(f"net cache {cache} cannot be written ({exc.strerror or exc}); set {CACHE_ENV} "
+                           f"to another folder") from exc
     os.close(fd)
     try:
         run_netconvert(network, junction_type, Path(tmp_name), copies)

@@ -82,3 +82,16 @@ def test_user_errors_are_one_line_and_leave_no_output(tmp_path, capsys, case):
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith("intersect: error:") and message in lines[0], err
     assert not list(tmp_path.rglob("episodes.csv")) and not list(tmp_path.rglob("*.tmp"))
+
+
+def test_more_workers_than_cores_is_said_in_one_warning_and_the_run_goes_on(tmp_path):
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    done = intersect("simulate", "--controller", "uncoordinated", "--scenarios", "3", "--workers", str(cores + 50),
+                     "--out", str(tmp_path / "out"), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    warning, = done.stderr.strip().splitlines()
+    assert warning == (f"intersect: warning: --workers {cores + 50} is more than the {cores} cores here; the extra "
+                       f"SUMO processes only compete for them")
+    assert len(pd.read_csv(tmp_path / "out" / "episodes.csv")) == 3

@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -54,6 +57,51 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(tmp_path, config):
     assert (cut / "shard-aim-00000").exists() and not (cut / "shard-uncoordinated-00000").exists()
     again = intersect("generate", "--config", str(config), "--episodes", "20", "--out", str(cut),
                       "--workers", "1", "--no-progress")
+    assert again.returncode == 0, again.stderr
+    assert files(cut) == files(whole)
+
+
+def _started(out: Path, proc: subprocess.Popen) -> None:
+    """Wait until a background generate has made its first shard."""
+    deadline = time.time() + 120
+    while not list(out.glob("shard-*[0-9]")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None and list(out.glob("shard-*[0-9]")), "the background generate did not start"
+
+
+def test_two_generates_into_one_folder_one_runs_the_other_refuses(tmp_path, config):
+    alone, shared = tmp_path / "alone", tmp_path / "shared"
+    assert intersect("generate", "--config", str(config), "--episodes", "100", "--out", str(alone),
+                     "--workers", "1", "--no-progress").returncode == 0
+    first = subprocess.Popen([sys.executable, "-m", "experiments.cli", "generate", "--config", str(config),
+                              "--episodes", "100", "--out", str(shared), "--workers", "1", "--no-progress"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (shared / ".intersect.owner").exists() and first.poll() is None and time.time() < deadline:
+        time.sleep(0.01)  # until the first holds the folder
+    second = intersect_here("generate", "--config", str(config), "--episodes", "100", "--out", str(shared),
+                            "--workers", "1", "--no-progress")  # in this process: refused at once
+    assert second.returncode == 2 and second.stderr.count("\n") == 1, second.stderr
+    assert f"{shared} is in use by intersect (pid {first.pid} on" in second.stderr
+    assert first.wait(timeout=300) == 0, first.stderr.read()
+    assert files(shared) == files(alone)
+
+
+def test_ctrl_c_stops_generate_at_once_and_the_rerun_resumes_to_the_same_bytes(tmp_path, config):
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    args = ["generate", "--config", str(config), "--episodes", "40", "--workers", "2", "--no-progress"]
+    assert intersect(*args, "--out", str(whole)).returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", *args, "--out", str(cut)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _started(cut, proc)
+    start = time.perf_counter()
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    code = proc.wait(timeout=30)
+    seconds, err = time.perf_counter() - start, proc.stderr.read()
+    assert code == 130 and seconds < 2.0, (code, seconds, err)
+    assert err.count("\n") == 1 and "interrupted" in err and "Traceback" not in err, err
+    assert not (cut / "manifest.json").exists()
+    again = intersect(*args, "--out", str(cut))
     assert again.returncode == 0, again.stderr
     assert files(cut) == files(whole)
 

@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sumo_bridge.controllers import Uncoordinated
+from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import run_episode
 from sumo_bridge.gym_env import IntersectionGymEnv
 from sumo_bridge.scenarios import Scenario, VehicleSpec
@@ -91,3 +92,41 @@ def test_continuous_flow_keeps_the_area_under_its_cap_and_spaces_each_arm(make_e
     assert rec.metrics["vehicles_entered"] == len(entered) == rec.metrics["vehicles_left"]
     assert not rec.metrics["collision"] and not rec.metrics["stuck"]
     assert (status[-1, entered] == LEFT).all()
+
+
+def test_gymnasium_env_refuses_a_non_finite_action():
+    env = IntersectionGymEnv()
+    env.reset(seed=1)
+    for bad in ([np.nan, 0, 0, 0, 0], [np.inf, 0, 0, 0, 0], [0.0, 0.0]):
+        with pytest.raises(ValueError, match="finite accelerations"):
+            env.step(np.array(bad))
+    env.close()
+
+
+def test_a_second_gymnasium_env_in_one_process_names_the_way_out():
+    first = IntersectionGymEnv()
+    first.reset(seed=1)
+    second = IntersectionGymEnv(EnvConfig(network="three_way"))
+    with pytest.raises(RuntimeError, match="AsyncVectorEnv"):
+        first.step(np.zeros(5))
+    second.reset(seed=2)
+    second.close()
+
+
+def test_an_async_vector_env_runs_two_intersections_side_by_side():
+    from functools import partial
+
+    import gymnasium as gym
+
+    from sumo_bridge.gym_env import ENV_ID
+
+    # "module:id" imports the module that registers the id in each new process
+    envs = gym.vector.AsyncVectorEnv([partial(gym.make, f"sumo_bridge.gym_env:{ENV_ID}")] * 2, context="spawn")
+    try:
+        obs, _ = envs.reset(seed=[3, 4])
+        assert obs.shape == (2, 5, 7) and not np.array_equal(obs[0], obs[1])
+        for _ in range(20):
+            obs, reward, terminated, truncated, _ = envs.step(np.zeros((2, 5), np.float32))
+        assert np.isfinite(reward).all() and obs.shape == (2, 5, 7)
+    finally:
+        envs.close()
