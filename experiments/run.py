@@ -33,7 +33,7 @@ from dt.dataset import EXPERT_SOURCE, write_json_atomic
 from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
 from experiments.plan import Evaluation, evaluations, model_stage
-from experiments.simulate import default_workers, simulate, worker_pool, write_csv_atomic
+from experiments.simulate import default_workers, worker_pool, write_episodes
 from experiments.tables import needed_settings, needs_every_share
 
 
@@ -135,10 +135,9 @@ class Runner:
         if not self._done(stage, key, path):
             path.parent.mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
-            episodes, _ = simulate(ev.job, self.workers, progress=self.progress, pool=pool)
-            write_csv_atomic(episodes, path)
+            write_episodes(ev.job, path, workers=self.workers, progress=self.progress, pool=pool)
             self._record(stage, key)
-            self.say(f"{stage}: {len(episodes)} episodes in {time.perf_counter() - start:.1f} s")
+            self.say(f"{stage}: {ev.job.scenarios} episodes in {time.perf_counter() - start:.1f} s")
         return pd.read_csv(path)
 
 

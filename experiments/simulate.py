@@ -220,17 +220,25 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
 
 
 def simulate_to(job: SimulateJob, folder: Path, workers: int = 1, progress: bool = True) -> Path:
-    """The job's episodes.csv (and trajectories.csv) in `folder`, written as the episodes finish: the
-    same bytes as `simulate`'s tables written whole, in memory that does not grow with the scenarios.
-    Each file is written under a temporary name and renamed at the end; returns episodes.csv."""
-    names = {"episodes": (folder / "episodes.csv", EPISODE_COLUMNS)}
-    if job.trajectories:
-        names["trajectories"] = (folder / "trajectories.csv", TRAJECTORY_COLUMNS)
+    """The job's episodes.csv (and trajectories.csv) in `folder`; returns episodes.csv."""
+    episodes = folder / "episodes.csv"
+    write_episodes(job, episodes, folder / "trajectories.csv" if job.trajectories else None, workers, progress)
+    return episodes
+
+
+def write_episodes(job: SimulateJob, episodes: Path, trajectories: Path | None = None, workers: int = 1,
+                   progress: bool = True, pool: ProcessPoolExecutor | None = None) -> None:
+    """The job's episode rows (and trajectory rows) written as the episodes finish: the same bytes as
+    `simulate`'s tables written whole, in memory that does not grow with the scenarios. Each file is
+    written under a temporary name and renamed at the end."""
+    names = {"episodes": (episodes, EPISODE_COLUMNS)}
+    if trajectories is not None:
+        names["trajectories"] = (trajectories, TRAJECTORY_COLUMNS)
     tmp = {k: path.with_name(f".{path.name}.tmp") for k, (path, _) in names.items()}
     files = {k: open(t, "w", newline="") for k, t in tmp.items()}
     try:
         first = True
-        for part in stream(job, workers, progress):
+        for part in stream(job, workers, progress, pool):
             rows = {"episodes": [r for r, _ in part], "trajectories": [row for _, t in part for row in t]}
             for k, fh in files.items():
                 pd.DataFrame(rows[k], columns=list(names[k][1])).to_csv(fh, header=first, index=False)
@@ -242,7 +250,6 @@ def simulate_to(job: SimulateJob, folder: Path, workers: int = 1, progress: bool
         for k, fh in files.items():
             fh.close()
             tmp[k].unlink(missing_ok=True)
-    return names["episodes"][0]
 
 
 def _in_order(pool: ProcessPoolExecutor, job: SimulateJob, chunks: Iterator[list[int]], bar: tqdm,
