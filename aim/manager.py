@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aim.tiles import RouteCoverage, TileGrid, grid_for_routes, route_coverage
+from aim.tiles import RouteCoverage, network_coverage
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, EpisodeContext, Observation
 
@@ -150,13 +150,15 @@ class AimController:
 
     def __init__(self, cfg: AimConfig = AimConfig()) -> None:
         self.cfg = cfg
-        self._coverage_cache: dict[tuple, tuple[TileGrid, dict[str, RouteCoverage]]] = {}
 
     # ---- set-up ------------------------------------------------------------------------------------
     def reset(self, context: EpisodeContext) -> None:
         self.ctx = context
-        self.grid, coverage = self._coverage(context)
-        self.cover = [coverage[r.route_id] for r in context.routes]
+        c = self.cfg
+        self.grid, coverage = network_coverage(context.scenario.network, list(context.network_routes), c.tile_m,
+                                               context.vehicle_length_m, context.vehicle_width_m,
+                                               c.static_buffer_m, c.sample_m)
+        self.cover = [coverage[(r.origin, r.destination)] for r in context.routes]
         dt = context.dt_s
         edge = self.grid.is_edge()
         self.buffer_steps = np.where(edge, self.cfg.time_buffer_edge_s, self.cfg.time_buffer_inner_s) / dt
@@ -167,18 +169,6 @@ class AimController:
         self.next_request = [int(round(v.entry_time_s / dt)) for v in context.scenario.vehicles]
         self.retry_steps = max(1, int(round(self.cfg.retry_interval_s / dt)))
         self._next_ask_step = 0
-
-    def _coverage(self, context: EpisodeContext) -> tuple[TileGrid, dict[str, RouteCoverage]]:
-        """Grid over every route of the network and each route's coverage, computed once per network."""
-        key = (context.scenario.network, context.vehicle_length_m, context.vehicle_width_m,
-               tuple((r.route_id, r.length_m) for r in context.network_routes))
-        if key not in self._coverage_cache:
-            routes = context.network_routes
-            grid = grid_for_routes(list(routes), self.cfg.tile_m, context.vehicle_width_m)
-            cover = {r.route_id: route_coverage(r, grid, context.vehicle_length_m, context.vehicle_width_m,
-                                                self.cfg.static_buffer_m, self.cfg.sample_m) for r in routes}
-            self._coverage_cache[key] = (grid, cover)
-        return self._coverage_cache[key]
 
     # ---- each step ---------------------------------------------------------------------------------
     def act(self, obs: Observation) -> np.ndarray:

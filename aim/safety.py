@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aim.manager import ReservationTable
-from aim.tiles import RouteCoverage, TileGrid, grid_for_routes, route_coverage
+from aim.tiles import network_coverage
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
@@ -93,11 +93,6 @@ class FilterConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"filter.{name} must be a finite number >= 0, got {value}")
-
-
-_COVERAGE: dict[tuple, tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]] = {}
-"""Tile grid and route coverages by network geometry and tile settings: a pure function of them, computed
-once per process (a tenth of a second per net) instead of once per episode slot."""
 
 
 class InvariantError(AssertionError):
@@ -239,7 +234,9 @@ class Supervisor:
     # ---- set-up ------------------------------------------------------------------------------------
     def reset(self, ctx: EpisodeContext) -> None:
         self.ctx = ctx
-        grid, coverage = self._coverage(ctx)
+        c = self.cfg
+        grid, coverage = network_coverage(ctx.scenario.network, list(ctx.network_routes), c.tile_m,
+                                          ctx.vehicle_length_m, ctx.vehicle_width_m, c.static_buffer_m, c.sample_m)
         self.cover = [coverage[(r.origin, r.destination)] for r in ctx.routes]
         edge = grid.is_edge()
         self.buffer_steps = np.where(edge, self.cfg.time_buffer_edge_s, self.cfg.time_buffer_inner_s) / ctx.dt_s
@@ -257,18 +254,6 @@ class Supervisor:
         self.next_commit = [0] * n
         self.retry_steps = max(1, int(round(self.cfg.commit_retry_s / ctx.dt_s)))
         self._flagged: set[int] = set()
-
-    def _coverage(self, ctx: EpisodeContext) -> tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]:
-        """Keyed by the routes' shape, not their ids: the copies of a tiled net share one computation."""
-        c = self.cfg
-        key = (ctx.scenario.network, ctx.vehicle_length_m, ctx.vehicle_width_m, c.tile_m, c.static_buffer_m, c.sample_m,
-               tuple((r.origin, r.destination, r.length_m) for r in ctx.network_routes))
-        if key not in _COVERAGE:
-            grid = grid_for_routes(list(ctx.network_routes), c.tile_m, ctx.vehicle_width_m)
-            cover = {(r.origin, r.destination): route_coverage(r, grid, ctx.vehicle_length_m, ctx.vehicle_width_m,
-                                                               c.static_buffer_m, c.sample_m) for r in ctx.network_routes}
-            _COVERAGE[key] = (grid, cover)
-        return _COVERAGE[key]
 
     # ---- each step ---------------------------------------------------------------------------------
     def correct(self, obs: Observation, proposed: np.ndarray) -> np.ndarray:

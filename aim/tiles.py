@@ -111,3 +111,21 @@ def route_coverage(route: RoutePath, grid: TileGrid, length_m: float, width_m: f
             s_out.append(s[b] + sample_m)
     s_in, s_out = np.asarray(s_in), np.asarray(s_out)
     return RouteCoverage(np.asarray(tiles, dtype=np.int64), s_in, s_out, float(s_in.min()), float(s_out.max()))
+
+
+_NETWORK_COVERAGE: dict[tuple, tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]] = {}
+
+
+def network_coverage(network: str, routes: list[RoutePath], tile_m: float, length_m: float, width_m: float,
+                     buffer_m: float, sample_m: float) -> tuple[TileGrid, dict[tuple[str, str], RouteCoverage]]:
+    """The grid over every route of a network and each route's coverage, by (origin, destination arm).
+    A pure function of the routes' shape and the settings, so it is computed once per process (a tenth
+    of a second per net) and shared by AIM and the safety filter, and by every copy of a tiled net."""
+    key = (network, tile_m, length_m, width_m, buffer_m, sample_m,
+           tuple((r.origin, r.destination, r.length_m) for r in routes))
+    if key not in _NETWORK_COVERAGE:
+        grid = grid_for_routes(list(routes), tile_m, width_m)
+        cover = {(r.origin, r.destination): route_coverage(r, grid, length_m, width_m, buffer_m, sample_m)
+                 for r in routes}
+        _NETWORK_COVERAGE[key] = (grid, cover)
+    return _NETWORK_COVERAGE[key]

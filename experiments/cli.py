@@ -11,8 +11,8 @@ from pathlib import Path
 import pandas as pd
 
 from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
-from experiments.config import ExperimentConfig, check_runnable, load_experiment
-from experiments.generate import episode_counts, generate
+from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
+from experiments.generate import generate
 from experiments.outputs import output_folder
 from experiments.registry import BASELINES, LEARNED, known_names, make_controller
 from experiments.simulate import SimulateJob, default_workers, simulate, simulate_to, worker_pool, write_csv_atomic
@@ -146,8 +146,6 @@ def _check_stream(stream: str) -> None:
 
 def _validate(args: argparse.Namespace) -> None:
     _check_stream(args.stream)
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     ScenarioConfig(n_vehicles=args.vehicles)
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"cannot use {args.out} as the output folder: it is a file")

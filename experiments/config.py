@@ -154,14 +154,11 @@ class ExperimentConfig:
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
             raise ConfigError(f"name must be a plain name (letters, digits, '.', '_', '-'; it names the "
                               f"results folder), got '{self.name}'")
-        if self.env.network in NETWORKS:
-            combinations = len(NETWORKS[self.env.network].arms) ** self.scenario.n_vehicles
-            d = self.dataset
-            total = d.episodes or round(d.collision_free_per_combination * combinations * (1 + d.collision_share))
-            if total > MAX_EPISODES:
-                raise ConfigError(f"dataset: {total:,} episodes, more than the limit of {MAX_EPISODES:,} "
-                                  f"(collision_free_per_combination x {combinations:,} entry combinations, "
-                                  f"with collision_share more)")
+        total = sum(episode_counts(self))
+        if total > MAX_EPISODES:
+            raise ConfigError(f"dataset: {total:,} episodes, more than the limit of {MAX_EPISODES:,} "
+                              f"(collision_free_per_combination x {_combinations(self):,} entry combinations, "
+                              f"with collision_share more)")
         if self.model.n_slots != self.scenario.n_vehicles:
             raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
                               f"({self.scenario.n_vehicles})")
@@ -258,6 +255,24 @@ def load_experiment(path: Path | str) -> ExperimentConfig:
         raise ConfigError(f"{path}: expected a mapping of sections at the top level")
     data.setdefault("name", path.stem)
     return build_section(ExperimentConfig, data, str(path))
+
+
+def _combinations(cfg: ExperimentConfig) -> int:
+    return len(NETWORKS[cfg.env.network].arms) ** cfg.scenario.n_vehicles
+
+
+def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[int, int]:
+    """The dataset's (collision-free, collision) episode counts; `episodes` (`--episodes`) rescales the
+    total, keeping the collision share."""
+    d = cfg.dataset
+    if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
+        raise ConfigError(f"--episodes must be at least 1 and at most {MAX_EPISODES:,}, got {episodes:,}")
+    episodes = episodes if episodes is not None else (d.episodes or None)
+    if episodes is not None:
+        n_free = int(round(episodes / (1 + d.collision_share)))
+        return n_free, episodes - n_free
+    n_free = d.collision_free_per_combination * _combinations(cfg)
+    return n_free, int(round(n_free * d.collision_share))
 
 
 def check_runnable(cfg: ExperimentConfig) -> None:

@@ -15,16 +15,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, MAX_EPISODES, SOURCES,
+from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES,
                         DatasetError, ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
-from experiments.config import ExperimentConfig, resolved
+from experiments.config import ExperimentConfig, episode_counts, resolved
 from experiments.process import process_pool, settle_heap
 from experiments.registry import COLLISION_MAKER, make_controller
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
-from sumo_bridge.scenarios import entry_combinations, make_scenario
-from sumo_bridge.types import Controller, stacked_states
+from sumo_bridge.scenarios import make_scenario
+from sumo_bridge.types import stacked_states
 
 
 @dataclass(frozen=True)
@@ -35,20 +35,6 @@ class ShardSpec:
     source: str
     first: int
     count: int
-
-
-def episode_counts(cfg: ExperimentConfig, episodes: int | None = None) -> tuple[int, int]:
-    """(collision-free, collision) episode counts; `episodes` rescales the total keeping the share."""
-    d = cfg.dataset
-    n_free = d.collision_free_per_combination * len(entry_combinations(cfg.env.network, cfg.scenario.n_vehicles))
-    n_col = int(round(n_free * d.collision_share))
-    episodes = episodes if episodes is not None else (d.episodes or None)
-    if episodes is not None:
-        if not 1 <= episodes <= MAX_EPISODES:
-            raise ConfigError(f"--episodes must be at least 1 and at most {MAX_EPISODES:,}, got {episodes:,}")
-        n_free = int(round(episodes / (1 + d.collision_share)))
-        n_col = episodes - n_free
-    return n_free, n_col
 
 
 def plan_shards(cfg: ExperimentConfig, n_free: int, n_col: int) -> list[ShardSpec]:
@@ -86,19 +72,10 @@ def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> t
     raise DatasetError(f"no collision in {tries} uncoordinated scenarios for collision episode {c}")
 
 
-_EXPERTS: dict[tuple, Controller] = {}
-"""This process's expert per name and config: AIM's route coverage is computed once."""
-
-
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
     """Run one shard's episodes in this process."""
     env = _env(cfg)
-    controller = None
-    if spec.source == EXPERT_SOURCE:
-        key = (cfg.dataset.expert, cfg.aim)
-        if key not in _EXPERTS:
-            _EXPERTS[key] = make_controller(cfg.dataset.expert, sections={"aim": cfg.aim})
-        controller = _EXPERTS[key]
+    controller = make_controller(cfg.dataset.expert, sections={"aim": cfg.aim}) if spec.source == EXPERT_SOURCE else None
     records = []
     for e in range(spec.first, spec.first + spec.count):
         if spec.source == EXPERT_SOURCE:

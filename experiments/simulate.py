@@ -257,13 +257,11 @@ def _in_order(pool: ProcessPoolExecutor, job: SimulateJob, chunks: Iterator[list
     """The tasks' results in order, with at most `ahead` tasks submitted and not yet taken."""
     queued: collections.deque = collections.deque()
     try:
-        for chunk in chunks:
-            queued.append(pool.submit(run_chunk, job, chunk))
-            if len(queued) >= ahead:
-                part = queued.popleft().result()
-                bar.update(len(part))
-                yield part
-        while queued:
+        while True:
+            while len(queued) < ahead and (chunk := next(chunks, None)) is not None:
+                queued.append(pool.submit(run_chunk, job, chunk))
+            if not queued:
+                return
             part = queued.popleft().result()
             bar.update(len(part))
             yield part

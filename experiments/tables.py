@@ -48,7 +48,6 @@ def format_table(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-
 def metrics_row(frame: pd.DataFrame) -> dict:
     return {"episodes": len(frame), "avg_return": round(frame["return"].mean(), 2),
             "avg_length_s": round(frame["length_s"].mean(), 2), "collision_rate": round(frame["collision"].mean(), 3),
