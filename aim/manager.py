@@ -5,19 +5,26 @@ limit up to v_max (or, failing that, by holding its speed through the box). The 
 proposal forward step by step with the simulator's own integration, turns it into the time each
 tile is touched (widened by a time buffer, longer on the grid's edge tiles), and accepts it if no
 tile is held by another vehicle then and the plan keeps its distance to the reserved vehicles it
-shares a lane with. An accepted vehicle follows its plan exactly; a refused one keeps able to stop
-before the entry line, braking at most at the limit, and asks again after `retry_interval_s`.
+shares a lane with. With `offers` on (the default), a manager that cannot grant the proposal answers
+with the earliest free arrival instead of a refusal, as Crossroads and RIM managers assign arrival
+times: slow to a hold speed, hold it, and accelerate so as to reach the line at one of a few arrival
+speeds, or else stop at the line and leave it at the earliest free time; the earliest arrival wins,
+the faster one on a tie. An accepted vehicle follows its plan exactly; a refused one keeps able to
+stop before the entry line, braking at most at the limit, and asks again after `retry_interval_s`.
+So every vehicle either holds a reservation of the box or can stop before it: the manager's safety.
+`fcfs` is the paper's manager (two proposals, a refusal, a retry every 0.5 s), controller `aim-fcfs`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from aim.schedule import accel_time_s
 from aim.tiles import RouteCoverage, network_coverage
 from sumo_bridge.errors import ConfigError
-from sumo_bridge.types import DRIVING, EpisodeContext, Observation
+from sumo_bridge.types import DRIVING, WAITING, EpisodeContext, Observation
 
 
 @dataclass(frozen=True)
@@ -32,8 +39,8 @@ class AimConfig:
     """A tile is held this long before and after it is touched [s]."""
     time_buffer_edge_s: float = 0.25
     """The same for tiles on the edge of the grid, where vehicles enter and leave [s]."""
-    retry_interval_s: float = 0.5
-    """A refused vehicle asks again after this long [s]."""
+    retry_interval_s: float = 0.1
+    """A refused vehicle asks again after this long [s] (the paper's manager: 0.5)."""
     stop_margin_m: float = 0.5
     """A vehicle without a reservation stops this far before the entry line [m]."""
     follow_gap_m: float = 1.0
@@ -45,14 +52,37 @@ class AimConfig:
     acceleration limit (AIM's: full speed until braking at the limit is needed). Lower starts braking
     earlier and more gently, so a vehicle that brakes late can still stop (margin for an imitator)."""
 
+    offers: bool = True
+    """A request that cannot be granted as proposed is answered with the earliest free arrival among
+    the offer profiles below, instead of a refusal (the paper's manager: False)."""
+    offer_speed_step_mps: float = 0.5
+    """Spacing of the hold speeds an offer may slow to, from this up to v_max [m/s]."""
+    arrival_speed_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
+    """Speeds, as fractions of v_max, at which an offer reaches the entry line after its hold."""
+    offer_horizon_s: float = 60.0
+    """Latest time after stopping at the line at which a stop-and-go offer may leave it [s]."""
+
     def __post_init__(self) -> None:
-        for name in ("tile_m", "retry_interval_s", "sample_m"):
+        if not self.arrival_speed_fractions or any(not 0 < f <= 1 for f in self.arrival_speed_fractions):
+            raise ConfigError(f"aim.arrival_speed_fractions must be a non-empty list of values in (0, 1], "
+                              f"got {list(self.arrival_speed_fractions)}")
+        for name in ("tile_m", "retry_interval_s", "sample_m", "offer_speed_step_mps", "offer_horizon_s"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"aim.{name} must be > 0, got {getattr(self, name)}")
         for name in ("static_buffer_m", "time_buffer_inner_s", "time_buffer_edge_s", "stop_margin_m",
                      "follow_gap_m", "approach_decel_mps2"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"aim.{name} must be >= 0, got {getattr(self, name)}")
+
+    def fcfs(self) -> AimConfig:
+        """The paper's manager with these buffers: proposals only, refusals, a retry every 0.5 s."""
+        return replace(self, offers=False, retry_interval_s=0.5)
+
+
+_OFFER_CHUNK = 8
+"""Slow profiles built per numpy call while a request looks for its earliest free arrival."""
+_STOP_TRIES = 8
+"""Free start times a stop-and-go offer tries against the lanes' spacing before the request is refused."""
 
 
 class Plan:
@@ -90,6 +120,51 @@ def play_forward(pos_m: float, speed_mps: float, hold_until_m: float, route_leng
     return np.concatenate(([speed_mps], v[:last])), np.concatenate(([pos_m], s[:last]))
 
 
+def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_from_m: np.ndarray,
+                  route_length_m: float, dt_s: float, v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds and positions (profiles x steps, step 0 now) of vehicles that change speed toward
+    `hold_mps[c]` at the limit, hold it until the front passes `ramp_from_m[c]`, then accelerate at
+    the limit up to v_max; rows run at least until each leaves the route. Same integration as the
+    simulator, so a row followed step by step is driven exactly."""
+    step = accel_mps2 * dt_s
+    change = np.abs(hold_mps - speed_mps)
+    sign = np.sign(hold_mps - speed_mps)
+    n1 = np.ceil(change / step - 1e-9).astype(np.int64)
+    moved = np.where(n1 > 0, n1 * speed_mps + sign * (step * n1 * (n1 - 1) / 2 + change), 0.0) * dt_s
+    n2 = np.maximum(0, np.ceil((ramp_from_m - pos_m - moved) / (hold_mps * dt_s) - 1e-9)).astype(np.int64)
+    ramp_at = n1 + n2
+    left_m = np.maximum(0.0, route_length_m - pos_m - moved - n2 * hold_mps * dt_s)
+    ramp_s = np.array([accel_time_s(w, d, accel_mps2, v_max_mps) for w, d in zip(hold_mps.tolist(), left_m.tolist())])
+    n = int((ramp_at + np.ceil(ramp_s / dt_s)).max()) + 3
+    k = np.arange(1, n + 1)[None, :]
+    v = np.where(k <= ramp_at[:, None], speed_mps + sign[:, None] * np.minimum(k * step, change[:, None]),
+                 np.minimum(hold_mps[:, None] + (k - ramp_at[:, None]) * step, v_max_mps))
+    v = np.concatenate([np.full((len(hold_mps), 1), speed_mps), v], axis=1)
+    s = pos_m + np.concatenate([np.zeros((len(hold_mps), 1)), np.cumsum(v[:, 1:], axis=1) * dt_s], axis=1)
+    return v, s
+
+
+def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m: float, dt_s: float,
+                v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """Speeds and positions of a vehicle that holds its speed, brakes at the limit to stand still at or
+    before `stop_at_m` (a stopped one stays where it is), and accelerates at the limit from the next
+    step on, until it leaves the route; with the index of its last standing step. None if it cannot
+    stop there any more."""
+    step = accel_mps2 * dt_s
+    brake = speed_mps - step * np.arange(1, int(math.ceil(speed_mps / step - 1e-9)) + 1)
+    brake[-1:] = 0.0  # the last braking step stands still
+    room = stop_at_m - pos_m - brake.sum() * dt_s
+    if room < -1e-9 and speed_mps > 0:
+        return None
+    cruise = int(room // (speed_mps * dt_s)) if speed_mps > 0 else 0
+    k = np.arange(1, int((math.sqrt(2 * max(route_length_m - pos_m, 0.0) / accel_mps2) + v_max_mps / accel_mps2)
+                          / dt_s) + 3)
+    v = np.concatenate(([speed_mps], np.full(cruise, speed_mps), brake, np.minimum(k * step, v_max_mps)))
+    s = pos_m + np.concatenate(([0.0], np.cumsum(v[1:]) * dt_s))
+    last = int(np.searchsorted(s, route_length_m, side="right")) + 1
+    return v[:last], s[:last], cruise + brake.size
+
+
 class ReservationTable:
     """Owner of every tile at every step of the episode (-1: free)."""
 
@@ -105,6 +180,11 @@ class ReservationTable:
     def is_free(self, steps: np.ndarray, tiles: np.ndarray) -> bool:
         self._ensure(int(steps.max(initial=0)))
         return bool(np.all(self.owner[steps, tiles] < 0))
+
+    def free_shifts(self, steps: np.ndarray, tiles: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+        """Which of `shifts` leave every cell (step + shift, tile) free."""
+        self._ensure(int(steps.max(initial=0) + shifts.max(initial=0)))
+        return np.all(self.owner[steps[None, :] + shifts[:, None], tiles[None, :]] < 0, axis=1)
 
     def reserve(self, steps: np.ndarray, tiles: np.ndarray, vehicle: int) -> None:
         self._ensure(int(steps.max(initial=0)))
@@ -176,6 +256,7 @@ class AimController:
         step = int(round(obs.time_s / dt))
         status, plans = obs.status_codes, self.plans
         driving = [i for i, st in enumerate(status) if st == DRIVING]
+        self._obs, self._driving = obs, driving
         if step >= self._next_ask_step:
             for i in self._askers(obs, driving, step):
                 self._request(i, obs, step)
@@ -206,6 +287,47 @@ class AimController:
         return sorted(due, key=lambda i: routes[i].box_entry_m - obs.route_pos[i])
 
     def _request(self, i: int, obs: Observation, step: int) -> None:
+        granted = self._offer(i, obs, step) if self.cfg.offers else self._propose(i, obs, step)
+        if granted is None:
+            self.next_request[i] = step + self.retry_steps
+            return
+        plan, (steps, tiles) = granted
+        self.table.reserve(steps, tiles, i)
+        self.plans[i] = plan
+
+    def _granted(self, i: int, plan: Plan) -> tuple[Plan, tuple[np.ndarray, np.ndarray]] | None:
+        cells = tile_cells(plan, self.cover[i], self.buffer_steps)
+        ok = (self.table.is_free(*cells) and self._spaced(i, plan)
+              and (not self.cfg.offers or self._clear_behind(i, plan)))
+        return (plan, cells) if ok else None
+
+    def _clear_behind(self, i: int, plan: Plan) -> bool:
+        """An offer slower than accelerating leaves room for whoever comes behind on the arm: every driving
+        vehicle behind it, and the next one still to enter (at its scenario time, or in continuous flow
+        once this one has passed the entry gate), can stop behind it braking at the limit from now or
+        from its entry. (An asker is the front-most vehicle of its arm without a reservation, so all
+        behind it have none.)"""
+        ctx, obs, step = self.ctx, self._obs, plan.start_step
+        arm = ctx.routes[i].origin
+        behind = [(obs.route_pos[j], obs.speed[j], 0) for j in self._driving
+                  if ctx.routes[j].origin == arm and obs.route_pos[j] < obs.route_pos[i]]
+        if not behind:
+            waiting = [j for j, st in enumerate(obs.status_codes) if st == WAITING and ctx.routes[j].origin == arm]
+            if waiting:
+                e = min(waiting, key=lambda j: ctx.scenario.vehicles[j].entry_time_s)
+                delay = (int(np.argmax(plan.pos_m >= ctx.entry_gate_m)) if ctx.continuous
+                         else int(round(ctx.scenario.vehicles[e].entry_time_s / ctx.dt_s)) - step)
+                behind.append((ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps, max(delay, 0)))
+        spacing, b = ctx.vehicle_length_m + self.cfg.follow_gap_m, ctx.accel_limit_mps2
+        for pos, speed, delay in behind:
+            t = np.arange(len(plan.pos_m) - delay) * ctx.dt_s
+            reach = pos + np.where(t < speed / b, speed * t - b * t * t / 2, speed * speed / (2 * b))
+            if np.any(plan.pos_m[delay:] - spacing < reach - 1e-9):
+                return False
+        return True
+
+    def _propose(self, i: int, obs: Observation, step: int) -> tuple[Plan, tuple] | None:
+        """The paper's request: accelerate from now, or else hold the speed through the box."""
         route, ctx = self.ctx.routes[i], self.ctx
         pos, speed = obs.route_pos[i], obs.speed[i]
         proposals = [pos]  # accelerate from now
@@ -213,13 +335,76 @@ class AimController:
             proposals.append(route.box_exit_m + ctx.vehicle_length_m)  # hold the speed through the box
         for hold_until in proposals:
             v, s = play_forward(pos, speed, hold_until, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
-            plan = Plan(step, v, s)
-            steps, tiles = tile_cells(plan, self.cover[i], self.buffer_steps)
-            if self.table.is_free(steps, tiles) and self._spaced(i, plan):
-                self.table.reserve(steps, tiles, i)
-                self.plans[i] = plan
-                return
-        self.next_request[i] = step + self.retry_steps
+            granted = self._granted(i, Plan(step, v, s))
+            if granted is not None:
+                return granted
+        return None
+
+    def _offer(self, i: int, obs: Observation, step: int) -> tuple[Plan, tuple] | None:
+        """The earliest free arrival: accelerating from now, else the slow profiles by arrival time (the
+        faster arrival on a tie), else stopping at the line and leaving it at the earliest free time.
+        Profiles are built a few at a time in the order of their arrival, so a request granted early
+        builds few."""
+        route, ctx = self.ctx.routes[i], self.ctx
+        pos, speed = obs.route_pos[i], obs.speed[i]
+        v, s = play_forward(pos, speed, pos, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
+        granted = self._granted(i, Plan(step, v, s))
+        if granted is not None or pos >= route.box_entry_m:
+            return granted
+        hold, ramp_from = self._slow_choices(pos, speed, route)
+        for first in range(0, len(hold), _OFFER_CHUNK):
+            rows = slice(first, first + _OFFER_CHUNK)
+            v, s = slow_profiles(pos, speed, hold[rows], ramp_from[rows], route.length_m, ctx.dt_s, ctx.v_max_mps,
+                                 ctx.accel_limit_mps2)
+            for row in range(len(v)):
+                last = int(np.searchsorted(s[row], route.length_m, side="right")) + 1
+                granted = self._granted(i, Plan(step, v[row, :last], s[row, :last]))
+                if granted is not None:
+                    return granted
+        return self._stop_and_go(i, pos, speed, step)
+
+    def _slow_choices(self, pos: float, speed: float, route) -> tuple[np.ndarray, np.ndarray]:
+        """Hold speeds and ramp starts of every slow profile (each hold speed of the grid with each arrival
+        speed above it), ordered by their arrival at the line, the faster arrival first on a tie (to the
+        step, from the continuous-time profile); one per arrival step."""
+        ctx, c = self.ctx, self.cfg
+        vmax, a, line = ctx.v_max_mps, ctx.accel_limit_mps2, route.box_entry_m
+        w, u = np.meshgrid(np.arange(c.offer_speed_step_mps, vmax, c.offer_speed_step_mps),
+                           vmax * np.asarray(c.arrival_speed_fractions))
+        w, u = w[u > w], u[u > w]
+        ramp_from = line - (u * u - w * w) / (2 * a)
+        changed_at = pos + np.abs(speed * speed - w * w) / (2 * a)
+        ramp_at = np.maximum(changed_at, ramp_from)
+        t = (np.abs(speed - w) / a + np.maximum(0.0, ramp_from - changed_at) / w
+             + np.array([accel_time_s(x, d, a, vmax) for x, d in zip(w.tolist(), np.maximum(0.0, line - ramp_at).tolist())]))
+        arrive = np.floor(t / ctx.dt_s)
+        order = np.lexsort((-u, arrive))
+        order = order[np.r_[True, np.diff(arrive[order]) > 0]]
+        return w[order], ramp_from[order]
+
+    def _stop_and_go(self, i: int, pos: float, speed: float, step: int) -> tuple[Plan, tuple] | None:
+        """Stop before the line and leave it at the earliest time whose cells are free and that keeps
+        the spacing. Leaving from rest is the same plan whenever it starts, so its cells are one set
+        shifted in time; a vehicle that would stand on a tile gets no such offer."""
+        route, ctx, c = self.ctx.routes[i], self.ctx, self.cfg
+        found = stop_and_go(pos, speed, route.box_entry_m - c.stop_margin_m, route.length_m, ctx.dt_s,
+                            ctx.v_max_mps, ctx.accel_limit_mps2)
+        if found is None or found[1][found[2]] >= self.cover[i].first_s_m:
+            return None
+        v, s, stand = found
+        steps, tiles = tile_cells(Plan(step, v, s), self.cover[i], self.buffer_steps)
+        horizon = int(round(c.offer_horizon_s / ctx.dt_s))
+        tries = _STOP_TRIES
+        for first in range(0, horizon + 1, 64):
+            shifts = np.arange(first, min(first + 64, horizon + 1))
+            for wait in shifts[self.table.free_shifts(steps, tiles, shifts)].tolist():
+                plan = Plan(step, np.insert(v, stand + 1, np.zeros(wait)), np.insert(s, stand + 1, np.full(wait, s[stand])))
+                if self._spaced(i, plan) and self._clear_behind(i, plan):
+                    return plan, (steps + wait, tiles)
+                tries -= 1
+                if not tries:  # the lanes, not the box, hold it back: ask again next time
+                    return None
+        return None
 
     def _spaced(self, i: int, plan: Plan) -> bool:
         """The plan keeps its distance to every reserved plan that shares its approach or exit lane."""
@@ -250,6 +435,16 @@ class AimController:
         # Fastest next speed v' from which braking at b still stops within the room left after this step.
         v_safe = max(0.0, -b * dt / 2 + math.sqrt((b * dt / 2) ** 2 + 2 * b * max(room, 0.0)) - b * dt)
         return (min(v_safe, ctx.v_max_mps) - obs.speed[i]) / dt
+
+
+class AimFcfsController(AimController):
+    """The paper's manager (`AimConfig.fcfs`): the vehicle's two proposals, or a refusal and a retry
+    every 0.5 s; the buffers and the rest of the configuration as given."""
+
+    name = "aim-fcfs"
+
+    def __init__(self, cfg: AimConfig = AimConfig()) -> None:
+        super().__init__(cfg.fcfs())
 
 
 class AimReplanController(AimController):

@@ -1,8 +1,9 @@
-"""AIM episodes/s against uncoordinated episodes/s on the same scenarios, in one run, one core.
+"""AIM episodes/s (the default, with offers, and the paper's `aim-fcfs`) against uncoordinated
+episodes/s on the same scenarios, in one run, one core.
 
 Usage: python benchmarks/aim_episodes_per_second.py [--episodes N] [--rounds R]
 
-Both play the same 5-vehicle 4-way scenarios to the end (the uncoordinated run does not stop at its
+All play the same 5-vehicle 4-way scenarios to the end (the uncoordinated run does not stop at its
 collisions), alternating in rounds so a change in machine load hits both alike. AIM's route coverage
 is computed before timing starts, as a dataset run computes it once per worker.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from aim.manager import AimController
+from aim.manager import AimController, AimFcfsController
 from experiments.process import settle_heap
 from sumo_bridge.controllers import Uncoordinated
 from sumo_bridge.env import EnvConfig, IntersectionEnv
@@ -35,7 +36,7 @@ def main() -> None:
     env = IntersectionEnv(EnvConfig(end_on_collision=False))
     scenarios = [make_scenario("four_way", ScenarioConfig(), "train", 0, i, per_combination=True)
                  for i in range(args.episodes)]
-    sides = {"aim": AimController(), "uncoordinated": Uncoordinated()}
+    sides = {"aim": AimController(), "aim-fcfs": AimFcfsController(), "uncoordinated": Uncoordinated()}
     for c in sides.values():
         timed(env, c, scenarios[:20])  # warm-up, and AIM's one-off coverage
     settle_heap()  # as every simulate and generate worker does after its set-up
@@ -51,8 +52,9 @@ def main() -> None:
     print(f"episodes: {len(scenarios)} (5 vehicles, four_way), {args.rounds} alternating rounds, one core")
     for name in sides:
         print(f"{name:14s} {rate[name]:8.1f} episodes/s  {steps[name]:9.0f} steps/s")
-    print(f"ratio AIM / uncoordinated: episodes/s {rate['aim'] / rate['uncoordinated']:.2f}   "
-          f"steps/s {steps['aim'] / steps['uncoordinated']:.2f}")
+    for name in ("aim", "aim-fcfs"):
+        print(f"ratio {name} / uncoordinated: episodes/s {rate[name] / rate['uncoordinated']:.2f}   "
+              f"steps/s {steps[name] / steps['uncoordinated']:.2f}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,13 @@
-"""A Decision Transformer (Chen et al. 2021) for accelerations of every vehicle slot, in one file.
+"""A Decision Transformer (Chen et al. 2021) for accelerations of every vehicle slot, in one file, and
+the behaviour-cloning MLP it is compared with.
 
 Per time step three tokens, interleaved as (return-to-go, state, action), each embedded linearly, plus
 a learned timestep embedding and a LayerNorm; causal GPT-2 style pre-LayerNorm blocks; the next action
 is read from the state token through tanh, scaled to the acceleration limit.
+
+`BehaviourCloning` maps the states of the last `history_steps` steps (no returns, no actions) through
+an MLP to the same accelerations; it trains on the same windows with the same loss and rolls out
+through the same policy, so the two differ in the model alone.
 
 Attention is causal within a sliding window of `context_k` steps: a token of step t sees the tokens of
 steps t-K+1 .. t that precede it. On a window of K steps that is plain causal attention; on a longer
@@ -311,6 +316,9 @@ class DecisionTransformer(nn.Module):
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def new_cache(self, rows: int) -> KVCache:
+        return KVCache(self.cfg, rows)
+
 
 class KVCache:
     """Keys and values of every episode slot's recent tokens, per layer, in a ring of 3K + 2 places: the
@@ -327,6 +335,106 @@ class KVCache:
 
     def clear(self, row: int) -> None:
         self.index[row] = NO_STEP
+
+    def take(self, old: KVCache) -> None:
+        """Copy the rows of a smaller cache (the policy grows its cache as episodes are added)."""
+        n = old.rows
+        self.index[:n] = old.index
+        for new_layer, old_layer in zip(self.keys + self.values, old.keys + old.values):
+            new_layer[:n] = old_layer
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """The behaviour-cloning MLP: `history_steps` states in, one acceleration per slot out."""
+
+    history_steps: int = 10
+    """States of the steps t-H+1 .. t the MLP sees (zeros before an episode's first)."""
+    hidden: int = 256
+    layers: int = 3
+    """Hidden layers of `hidden` units each (GELU)."""
+    dropout: float = 0.1
+    n_slots: int = 5
+    accel_limit_mps2: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name in ("history_steps", "hidden", "layers", "n_slots"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"bc.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"bc.dropout must be in [0, 1), got {self.dropout}")
+
+    # What training and rollouts read of a model's config, with the meaning they have for the DT.
+    context_k = property(lambda self: self.history_steps)
+    action_horizon = 1
+    ensemble_age_weight = 0.0
+
+    @property
+    def state_dim(self) -> int:
+        return self.n_slots * FEATURES_PER_SLOT
+
+
+class BehaviourCloning(nn.Module):
+    def __init__(self, cfg: BCConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        width = [cfg.history_steps * cfg.state_dim] + [cfg.hidden] * cfg.layers
+        layers: list[nn.Module] = []
+        for a, b in zip(width[:-1], width[1:]):
+            layers += [nn.Linear(a, b), nn.GELU(), nn.Dropout(cfg.dropout)]
+        self.net = nn.Sequential(*layers, nn.Linear(width[-1], cfg.n_slots))
+
+    def _act(self, history: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(history.flatten(-2))) * self.cfg.accel_limit_mps2
+
+    def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
+                timesteps: torch.Tensor, chunk: bool = False) -> torch.Tensor:
+        """As `DecisionTransformer.forward`; entry t sees the states of steps t-H+1 .. t of the window
+        (zeros before it) and nothing else."""
+        h = self.cfg.history_steps
+        padded = F.pad(states, (0, 0, h - 1, 0))  # (B, L + h - 1, S)
+        out = self._act(padded.unfold(1, h, 1).transpose(-1, -2))  # windows (B, L, h, S) -> (B, L, n_slots)
+        return out.unsqueeze(-2) if chunk else out
+
+    def step(self, cache: StateCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
+             prev_actions: torch.Tensor, t: torch.Tensor, chunk: bool = False) -> torch.Tensor:
+        """One rollout step: the new states join their rows' histories, the oldest drops out."""
+        cache.states[rows] = torch.cat([cache.states[rows, 1:], states[:, None]], dim=1)
+        out = self._act(cache.states[rows])
+        return out.unsqueeze(-2) if chunk else out
+
+    def new_cache(self, rows: int) -> StateCache:
+        return StateCache(self.cfg, rows)
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+class StateCache:
+    """Each episode slot's last `history_steps` normalised states (zeros before its first step)."""
+
+    def __init__(self, cfg: BCConfig, slots: int) -> None:
+        self.rows = slots
+        self.states = torch.zeros(slots, cfg.history_steps, cfg.state_dim)
+
+    def clear(self, row: int) -> None:
+        self.states[row] = 0.0
+
+    def take(self, old: StateCache) -> None:
+        self.states[:old.rows] = old.states
+
+
+DT_KIND, BC_KIND = "dt", "bc"
+MODEL_KINDS = {DT_KIND: (DTConfig, DecisionTransformer), BC_KIND: (BCConfig, BehaviourCloning)}
+"""A saved model's `kind` -> its config and model classes."""
+
+
+def kind_of(cfg: DTConfig | BCConfig) -> str:
+    return next(kind for kind, (c, _) in MODEL_KINDS.items() if isinstance(cfg, c))
+
+
+def build_model(cfg: DTConfig | BCConfig) -> nn.Module:
+    return MODEL_KINDS[kind_of(cfg)][1](cfg)
 
 
 def state_features(states: torch.Tensor, status: torch.Tensor, route_pos_m: torch.Tensor) -> torch.Tensor:

@@ -1,8 +1,10 @@
-"""Rollouts of a trained Decision Transformer (the paper's Algorithm 2) as a controller.
+"""Rollouts of a trained Decision Transformer (the paper's Algorithm 2) as a controller, and of the
+behaviour-cloning MLP through the same policy.
 
 The return-to-go starts at a target (by default the mean return of the training episodes) and falls by
 each observed reward; every step the new tokens go through the model, attending over the cached last K
-steps, and the prediction read from the newest state token is the acceleration of every slot.
+steps, and the prediction read from the newest state token is the acceleration of every slot. The MLP
+ignores the return and sees its cached last states.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import KVCache, state_features
+from dt.model import state_features
 from dt.train import load_model, model_folder
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation, stacked_states
@@ -45,7 +47,8 @@ class BatchedDT:
                  ensemble_age_weight: float | None = None) -> None:
         self.model, self.norm, self.info = _model(model_path)
         self.target_return = self.norm.target_return if target_return is None else float(target_return)
-        self.cache: KVCache | None = None
+        self.cache = None
+        """The model's per-episode memory (`KVCache`, or `StateCache` for the MLP), grown on demand."""
         self.slots: dict[int, dict] = {}
         cfg = self.model.cfg
         g = cfg.ensemble_age_weight if ensemble_age_weight is None else float(ensemble_age_weight)
@@ -73,12 +76,9 @@ class BatchedDT:
         grown = torch.zeros(rows, *self.planned.shape[1:]), torch.zeros(rows, *self.planned.shape[1:])
         grown[0][:len(self.planned)], grown[1][:len(self.planned)] = self.planned, self.planned_weight
         self.planned, self.planned_weight = grown
-        old, self.cache = self.cache, KVCache(self.model.cfg, rows)
+        old, self.cache = self.cache, self.model.new_cache(rows)
         if old is not None:
-            n = old.rows
-            self.cache.index[:n] = old.index
-            for new_layer, old_layer in zip(self.cache.keys + self.cache.values, old.keys + old.values):
-                new_layer[:n] = old_layer
+            self.cache.take(old)
 
     def _inputs(self, observations: list[Observation], hist: list[dict]) -> torch.Tensor:
         """Normalised model inputs (b, state_dim). Slot k shows vehicle h["vehicles"][k]; a slot without
@@ -176,12 +176,15 @@ class DTController:
     name = "dt"
     drives = True
     needs_model = True
+    model_kind = "dt"
+    """The kind of trained model it is built from (`dt.model.MODEL_KINDS`)."""
     batched = True
     """`simulate` plays its episodes many at a time through `BatchedDT`, one forward pass for all."""
     junction_type = "priority"
 
     def __init__(self, model_path: str | Path, target_return: float | None = None) -> None:
         self.batch = BatchedDT(model_path, target_return)
+        check_kind(self.batch.info, self.model_kind, model_path)
         self.max_vehicles = self.batch.model.cfg.n_slots
         """Its model's vehicle slots (the class says any number: it is known once the model is)."""
 
@@ -190,3 +193,18 @@ class DTController:
 
     def act(self, obs: Observation) -> np.ndarray:
         return self.batch.act_batch([0], [obs])[0]
+
+
+class BCController(DTController):
+    """Behaviour cloning: the MLP of a run's `bc` model, through the same policy."""
+
+    name = "bc"
+    model_kind = "bc"
+
+
+def check_kind(info: dict, kind: str, model_path: str | Path) -> None:
+    """A model of the kind a controller drives with, or one line naming the one it is."""
+    found = info.get("kind", "dt")
+    if found != kind:
+        raise ConfigError(f"the model at {model_path} is a '{found}' model, not a '{kind}' one "
+                          f"(use --controller {found})")

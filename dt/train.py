@@ -1,4 +1,5 @@
-"""Offline training of the Decision Transformer on a dataset from `intersect generate`.
+"""Offline training of the Decision Transformer (or the behaviour-cloning MLP, `BCConfig`) on a dataset
+from `intersect generate`: the same windows, loss and optimiser for both.
 
 A run folder holds `checkpoint/` (weights and optimiser state in safetensors, everything else in
 JSON: no pickle, so a checkpoint from someone else cannot run code), `loss.csv` and `loss.png`. A
@@ -22,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from dt.dataset import Dataset
-from dt.model import DecisionTransformer, DTConfig, state_features
+from dt.model import MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features
 from sumo_bridge.errors import ConfigError, SimulationError
 
 
@@ -203,7 +204,7 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]
     opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
-def save_checkpoint(folder: Path, model: DecisionTransformer, opt: torch.optim.Optimizer, sched, info: dict,
+def save_checkpoint(folder: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, sched, info: dict,
                     rng: np.random.Generator, losses: list[tuple[int, int, float, float]]) -> None:
     """Write the checkpoint (with the losses so far) to a temporary folder, then swap it in."""
     tmp, old = folder.with_name(folder.name + ".tmp"), folder.with_name(folder.name + ".old")
@@ -259,9 +260,9 @@ def model_folder(path: Path | str) -> Path:
     return path / "checkpoint" if (path / "checkpoint").is_dir() else path
 
 
-def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[DecisionTransformer, Normaliser, dict]:
-    """A trained model (eval mode), its normaliser and its info, from a run (`model_folder`) or a
-    model folder."""
+def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, Normaliser, dict]:
+    """A trained model (eval mode; its info's `kind` says which, 'dt' when absent), its normaliser and
+    its info, from a run (`model_folder`) or a model folder."""
     path = Path(path)
     folder = model_folder(path)
     info_file = folder / "model.json"
@@ -269,7 +270,7 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[De
         raise ConfigError(f"no trained model at {path} (model.json missing)")
     try:
         info = json.loads(info_file.read_text())
-        model = DecisionTransformer(DTConfig(**info["model"]))
+        model = build_model(MODEL_KINDS[info.get("kind", "dt")][0](**info["model"]))
         model.load_state_dict(load_file(folder / "model.safetensors"))
         norm = Normaliser.from_json(info["normaliser"])
     except (OSError, ValueError, KeyError, TypeError, AttributeError, RuntimeError, ConfigError,
@@ -287,7 +288,7 @@ def _first_line(exc: BaseException) -> str:
 
 
 # ---- the loop --------------------------------------------------------------------------------------------
-def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, resolved_config: dict,
+def train(model_cfg: DTConfig | BCConfig, cfg: TrainConfig, data_dir: Path, out: Path, resolved_config: dict,
           progress: bool = True, collision_episodes: int | None = None, keep_iterations: bool = False) -> dict:
     """Train (or resume training) into `out`; returns the final model info. `collision_episodes`
     limits the collision episodes used (all when None); `keep_iterations` keeps every iteration's
@@ -299,7 +300,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = DecisionTransformer(model_cfg).to(device)
+    model = build_model(model_cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     # linear warm-up, then constant: `_check_longer` relies on a schedule that does not know the total
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, cfg.warmup_steps)))
@@ -321,7 +322,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
         shutil.rmtree(out / "selected", ignore_errors=True)  # chosen among fewer iterations than there will be
     else:
         norm = Normaliser.from_dataset(data, cfg.normalisation_episodes, cfg.return_scale)
-    info = {"model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
+    info = {"kind": kind_of(model_cfg), "model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
             "dataset": str(data_dir), "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
     autocast = autocast_for(device, cfg.precision)
     steps = window_steps(model_cfg, cfg)
@@ -349,7 +350,7 @@ def train(model_cfg: DTConfig, cfg: TrainConfig, data_dir: Path, out: Path, reso
     return info
 
 
-def train_step(model: DecisionTransformer, opt: torch.optim.Optimizer, batch: dict, norm: Normaliser,
+def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, norm: Normaliser,
                device: torch.device, cfg: TrainConfig, autocast) -> float:
     """One optimiser step on a batch of windows; returns its loss."""
     returns, states, actions, timesteps, mask = batch_tensors(batch, norm, device, cfg.change_weight)
@@ -481,7 +482,7 @@ def plot_losses(out: Path, losses: list[tuple[int, int, float, float]]) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("training step")
     ax.set_ylabel("action MSE [(m/s²)²]")
-    ax.set_title("Decision Transformer training loss")
+    ax.set_title("training loss")
     fig.tight_layout()
     fig.savefig(out / "loss.png", dpi=120)
     plt.close(fig)

@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--speed-noise", type=_finite, default=0.0,
                      help="velocity noise u_max: executed speed x (1 + u), u ~ U[-u_max, u_max] per vehicle per step")
     sim.add_argument("--net-file", default=None, help="run on this net instead of the built one")
-    sim.add_argument("--model", default=None, help="trained model folder, for --controller dt")
+    sim.add_argument("--model", default=None, help="trained model folder, for --controller dt or bc")
     sim.add_argument("--batch", type=int, default=100, help="episodes played at once by --controller dt")
     sim.add_argument("--target-return", type=_finite_non_negative, default=None,
                      help="initial return-to-go for --controller dt (default: mean training return)")

@@ -24,7 +24,7 @@ from experiments.selection import SelectionConfig
 from experiments.simulate import MAX_SCENARIOS
 from experiments.tables import TABLES, needed_settings, needs_every_share
 from networks import NETWORKS
-from dt.model import DTConfig
+from dt.model import BCConfig, DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
@@ -144,6 +144,8 @@ class ExperimentConfig:
     aim: AimConfig = field(default_factory=AimConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     model: DTConfig = field(default_factory=DTConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+    """The behaviour-cloning MLP trained beside each DT when `evaluate.dt_controllers` names 'bc'."""
     train: TrainConfig = field(default_factory=TrainConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
@@ -159,6 +161,8 @@ class ExperimentConfig:
             raise ConfigError(f"dataset: {total:,} episodes, more than the limit of {MAX_EPISODES:,} "
                               f"(collision_free_per_combination x {_combinations(self):,} entry combinations, "
                               f"with collision_share more)")
+        if self.bc.n_slots != self.model.n_slots or self.bc.accel_limit_mps2 != self.model.accel_limit_mps2:
+            raise ConfigError("bc.n_slots and bc.accel_limit_mps2 must equal model's")
         if self.model.n_slots != self.scenario.n_vehicles:
             raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
                               f"({self.scenario.n_vehicles})")

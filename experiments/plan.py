@@ -10,6 +10,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from dt.model import DT_KIND
 from experiments.registry import traits
 from experiments.simulate import SimulateJob
 
@@ -66,11 +67,20 @@ def evaluation_name(setting: str, controller: str, share: float | None = None) -
     return f"{setting}-{controller}"
 
 
-def model_stage(cfg: ExperimentConfig, share: float) -> tuple[str, str]:
-    """Stage name and results sub-folder of the model trained with collision share `share`."""
+def model_stage(cfg: ExperimentConfig, share: float, kind: str = DT_KIND) -> tuple[str, str]:
+    """Stage name and results sub-folder of the model of `kind` trained with collision share `share`
+    (behaviour cloning's in the DT's folder, under bc/)."""
     if abs(share - cfg.evaluate.model_share) < 1e-12:
-        return "model", "model"
-    return f"model-collision-{share:.2f}", f"models/collision-{share:.2f}"
+        stage, sub = "model", "model"
+    else:
+        stage, sub = f"model-collision-{share:.2f}", f"models/collision-{share:.2f}"
+    return (stage, sub) if kind == DT_KIND else (f"{stage}-{kind}", f"{sub}/{kind}")
+
+
+def model_kinds(cfg: ExperimentConfig) -> list[str]:
+    """The kinds of model the experiment's learned rows are built from (the DT's always: selection, the
+    figures and Table II's groups read it)."""
+    return list(dict.fromkeys([DT_KIND, *(traits(c).model_kind for c in cfg.evaluate.dt_controllers)]))
 
 
 def runs_in(controller: str, kw: dict, cfg: ExperimentConfig) -> bool:
@@ -82,18 +92,19 @@ def runs_in(controller: str, kw: dict, cfg: ExperimentConfig) -> bool:
     return kw.get("vehicles", cfg.scenario.n_vehicles) <= t.max_vehicles and (t.continuous or not kw.get("flow"))
 
 
-def evaluations(cfg: ExperimentConfig, needed: dict[str, bool], models: dict[float, Path]) -> list[Evaluation]:
+def evaluations(cfg: ExperimentConfig, needed: dict[str, bool], models: dict[float, dict[str, Path]]) -> list[Evaluation]:
     """Every evaluation of the settings in `needed` (setting -> one trained model per collision share,
-    else only evaluate.model_share's), each once: the trained model's rows and the baselines."""
+    else only evaluate.model_share's), each once: the trained models' rows and the baselines.
+    `models`: per collision share, each kind's model folder."""
     ev = cfg.evaluate
     wanted: dict[str, Evaluation] = {}
     for setting, per_share in needed.items():
         kw = settings(cfg)[setting]
         for share in (models if per_share else [ev.model_share]):
             for learned in ev.dt_controllers:
-                name = evaluation_name(setting, learned, share)
-                wanted.setdefault(name, Evaluation(name, job(cfg, learned, model=models[share], **kw),
-                                                   model_stage(cfg, share)[0]))
+                name, kind = evaluation_name(setting, learned, share), traits(learned).model_kind
+                wanted.setdefault(name, Evaluation(name, job(cfg, learned, model=models[share][kind], **kw),
+                                                   model_stage(cfg, share, kind)[0]))
         for controller in ev.baselines:
             if runs_in(controller, kw, cfg):
                 name = evaluation_name(setting, controller)

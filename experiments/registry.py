@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from functools import cache, partial
 from importlib.metadata import entry_points
 
-from aim.manager import AimController, AimReplanController
+from aim.manager import AimController, AimFcfsController, AimReplanController
 from aim.optimal import OptimalController
 from aim.safety import FILTER_SUFFIX, FilteredBatch, FilterConfig, SafetyFilter
 from sumo_bridge.controllers import RandomController, SumoRules, Uncoordinated
@@ -31,6 +31,7 @@ CONTROLLERS: dict[str, Callable[[], Controller]] = {
     "uncoordinated": Uncoordinated,
     "random": RandomController,
     "aim": AimController,
+    "aim-fcfs": AimFcfsController,
     "aim-replan": AimReplanController,
     "optimal": OptimalController,
     "sumo-priority": partial(SumoRules, "sumo-priority", "priority"),
@@ -40,6 +41,8 @@ CONTROLLERS: dict[str, Callable[[], Controller]] = {
 }
 LEARNED = "dt"
 """The Decision Transformer: built from a trained model (`--model`)."""
+CLONED = "bc"
+"""Behaviour cloning, the DT's standard peer: an MLP trained on the same data in the same run."""
 ENTRY_POINT_GROUP = "intersect.controllers"
 
 # The roles the experiments give controllers, by default (each one a config field's default).
@@ -47,8 +50,8 @@ BASELINES: tuple[str, ...] = tuple(c for c in CONTROLLERS if c != "random")
 """The controllers `intersect baselines` compares."""
 TABLE_BASELINES: tuple[str, ...] = ("aim", "optimal", "sumo-priority", "sumo-allway-stop", "sumo-tls")
 """`evaluate.baselines`: measured beside the trained model in every table."""
-LEARNED_ROWS: tuple[str, ...] = (LEARNED, LEARNED + FILTER_SUFFIX)
-"""`evaluate.dt_controllers`: the trained model alone and behind the safety filter."""
+LEARNED_ROWS: tuple[str, ...] = (LEARNED, LEARNED + FILTER_SUFFIX, CLONED)
+"""`evaluate.dt_controllers`: the trained model alone and behind the safety filter, and behaviour cloning."""
 EXPERT = "aim"
 """`dataset.expert`: the collision-free controller of the data (the paper's AIM)."""
 COLLISION_MAKER = "uncoordinated"
@@ -72,11 +75,13 @@ class Traits:
     """Table II compares the trained model with it scenario by scenario."""
     config_section: str | None = None
     """The experiment file's section its constructor takes (AIM: 'aim')."""
+    model_kind: str | None = None
+    """With `needs_model`: the kind of trained model it is built from ('dt' or 'bc')."""
 
 
 def known_names() -> list[str]:
     """Every name `--controller` accepts without `+filter` (plug-ins by path aside)."""
-    return [*CONTROLLERS, LEARNED, *sorted(_entry_points())]
+    return [*CONTROLLERS, LEARNED, CLONED, *sorted(_entry_points())]
 
 
 @cache
@@ -87,10 +92,10 @@ def _entry_points() -> dict[str, object]:
 @cache
 def controller_class(base: str) -> type:
     """The class behind a name without `+filter`; unknown or unimportable names are one-line errors."""
-    if base == LEARNED:
-        from dt.policy import DTController
+    if base in (LEARNED, CLONED):
+        from dt.policy import BCController, DTController
 
-        return DTController
+        return DTController if base == LEARNED else BCController
     if base in CONTROLLERS:
         factory = CONTROLLERS[base]
         return getattr(factory, "func", factory)  # a partial of a class, or the class
@@ -162,10 +167,12 @@ def make_controller(name: str, model_path: str | None = None, filter_cfg: Filter
 
 def make_batch_policy(name: str, model_path: str, target_return: float | None, ensemble_age_weight: float | None,
                       filter_cfg: FilterConfig = FilterConfig()):
-    """The batch policy of a `batched` controller (the Decision Transformer), behind the filter if asked."""
-    from dt.policy import BatchedDT
+    """The batch policy of a `batched` controller (the Decision Transformer, behaviour cloning), behind the
+    filter if asked."""
+    from dt.policy import BatchedDT, check_kind
 
     policy = BatchedDT(model_path, target_return, ensemble_age_weight)
+    check_kind(policy.info, traits(name).model_kind, model_path)
     return FilteredBatch(policy, filter_cfg) if split_filter(name)[1] else policy
 
 

@@ -32,7 +32,9 @@ def write(cfg: ExperimentConfig, out: Path, frames: dict, model: Path, runner) -
              f"{ev.scenarios} scenarios per table; {cfg.scenario.n_vehicles} vehicles on {cfg.env.network} "
              f"unless the table says otherwise. The DT of Tables II, III and V was trained with collision share "
              f"{ev.model_share}; dt+filter is the same model behind the safety filter (interventions: share of "
-             f"driving vehicle-steps it changed). Lengths in s; a single interaction ends at a collision.", ""]
+             f"driving vehicle-steps it changed); bc is behaviour cloning, an MLP on the last "
+             f"{cfg.bc.history_steps} states trained on the same data with the same steps. Lengths in s; a "
+             f"single interaction ends at a collision.", ""]
     for name, table in tables.items():
         lines += [f"## {TABLES[name].title}", "", format_table(table.fillna("")), ""]
     if figures:

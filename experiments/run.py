@@ -10,7 +10,8 @@ Layout of results/<name>/:
     stages.json                stage -> config hash
     dataset/                   the offline dataset (AIM + collision episodes)
     model/                     the Decision Transformer of evaluate.model_share (`--model` accepts it)
-    models/collision-0.05/ ... one per other share of Table I
+    model/bc/                  behaviour cloning on the same data (`--controller bc --model results/<name>/model/bc`)
+    models/collision-0.05/ ... one per other share of Table I (each with its bc/)
     episodes/<evaluation>.csv  one row per scenario per evaluation
     table_*.csv, summary.md    the tables
     fig3_*.png, fig4_noise.png, training_loss.png, fcd/   figures and sumo-gui replays
@@ -30,9 +31,10 @@ import pandas as pd
 import yaml
 
 from dt.dataset import EXPERT_SOURCE, write_json_atomic
+from dt.model import BC_KIND, DT_KIND
 from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
-from experiments.plan import Evaluation, evaluations, model_stage
+from experiments.plan import Evaluation, evaluations, model_kinds, model_stage
 from experiments.simulate import default_workers, worker_pool, write_episodes
 from experiments.tables import needed_settings, needs_every_share
 
@@ -126,6 +128,26 @@ class Runner:
                   f"{time.perf_counter() - start:.1f} s")
         return folder
 
+    def train_clone(self, share: float, dataset: Path) -> Path:
+        """Behaviour cloning on the DT's data and budget: the same windows, batch size, steps and seed
+        (`train:`), its last iteration kept (no selection, no DAgger)."""
+        from dt.dataset import Dataset
+        from dt.train import train
+
+        stage, sub = model_stage(self.cfg, share, BC_KIND)
+        folder, c = self.out / sub, self.cfg
+        key = config_hash({"dataset": self.dataset_key(), "bc": c.bc, "train": c.train, "share": share})
+        if self._done(stage, key, folder / "checkpoint" / "model.json"):
+            return folder
+        self._start(stage, key, folder)
+        n_aim = Dataset(dataset, verify=False).manifest["episodes"][EXPERT_SOURCE]
+        start = time.perf_counter()
+        train(c.bc, c.train, dataset, folder, {"bc": dataclasses.asdict(c.bc), "train": dataclasses.asdict(c.train)},
+              progress=False, collision_episodes=int(round(share * n_aim)))
+        self._record(stage, key)
+        self.say(f"{stage}: trained in {time.perf_counter() - start:.1f} s")
+        return folder
+
     def evaluate(self, ev: Evaluation, pool: ProcessPoolExecutor | None = None) -> pd.DataFrame:
         path = self.out / "episodes" / f"{ev.name}.csv"
         job_fields = {k: v for k, v in dataclasses.asdict(ev.job).items() if k != "model_path"}
@@ -154,10 +176,11 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
     dataset = runner.make_dataset()
     ev = cfg.evaluate
     shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if needs_every_share(cfg) else ())])
-    models = {share: runner.train_model(share, dataset) for share in shares}
+    trainers = {DT_KIND: runner.train_model, BC_KIND: runner.train_clone}
+    models = {share: {kind: trainers[kind](share, dataset) for kind in model_kinds(cfg)} for share in shares}
     with worker_pool(runner.workers) as pool:  # the evaluations share worker processes
         frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, needed_settings(cfg), models)}
-    report.write(cfg, out, frames, models[ev.model_share], runner)
+    report.write(cfg, out, frames, models[ev.model_share][DT_KIND], runner)
     runner.say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
     return out
 

@@ -19,8 +19,8 @@ if TYPE_CHECKING:
     from experiments.config import ExperimentConfig
 
 
-SUMMARY_COLUMNS = ("network", "controller", "return", "length_s", "collision", "mean_delay_s", "stuck",
-                   "max_abs_accel_mps2", "interventions")
+SUMMARY_COLUMNS = ("network", "controller", "return", "length_s", "collision", "mean_delay_s", "stopped_share",
+                   "stuck", "max_abs_accel_mps2", "interventions")
 """The episode columns `summary_table` reads."""
 
 
@@ -34,6 +34,7 @@ def summary_table(episodes: pd.DataFrame) -> pd.DataFrame:
         "avg_length_s": g["length_s"].mean().round(2),
         "collision_rate": g["collision"].mean().round(3),
         "mean_delay_s": g["mean_delay_s"].mean().round(2),
+        "stopped_share": g["stopped_share"].mean().round(3),
         "stuck_rate": g["stuck"].mean().round(3),
         "max_abs_accel_mps2": g["max_abs_accel_mps2"].max().round(2),
         "interventions": g["interventions"].mean().round(3),

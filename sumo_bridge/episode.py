@@ -31,6 +31,20 @@ def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.nd
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
 
+STOP_MPS = 0.1
+"""A vehicle slower than this before the junction box counts as having stopped there [m/s]."""
+
+
+def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray) -> float:
+    """Share of the vehicles that entered which stood still (below `STOP_MPS`) before the box."""
+    speed = np.array([o.speed for o in observations], dtype=float)
+    pos = np.array([o.route_pos for o in observations], dtype=float)
+    status = np.array([o.status_codes for o in observations])
+    stopped = ((status == DRIVING) & (speed < STOP_MPS) & (pos < box_entry_m)).any(axis=0)
+    entered = (status != WAITING).any(axis=0)
+    return float(stopped[entered].mean()) if entered.any() else 0.0
+
+
 def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario) -> EpisodeRecord:
     """Play the scenario to its end (all left, a collision if the env ends there, or the time limit)."""
     obs = env.reset(scenario, drive=controller.drives)
@@ -68,6 +82,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collision_geometric": bool(env.collision_geometric),
         "collisions": len(env.collision_pairs),
         "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
+        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.context.routes])),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),

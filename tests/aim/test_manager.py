@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aim.manager import AimConfig, Plan, ReservationTable, keeps_distance, play_forward, tile_cells
+from aim.manager import (AimConfig, Plan, ReservationTable, keeps_distance, play_forward, slow_profiles, stop_and_go,
+                         tile_cells)
 from aim.tiles import RouteCoverage
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
@@ -24,6 +25,37 @@ def test_hold_keeps_the_speed_until_the_given_position():
     v, s = play_forward(0.0, 8.0, 20.0, 50.0, 0.1, 13.89, 1.5)
     held = s[:-1] < 20.0
     assert np.all(v[1:][held] == 8.0) and v[-1] > 8.0
+
+
+def test_slow_profiles_are_driven_exactly_and_hold_until_their_ramp():
+    hold, ramp = np.array([4.0, 8.0, 12.0, 13.89]), np.array([40.0, 50.0, 30.0, 5.0])
+    v, s = slow_profiles(5.0, 10.0, hold, ramp, 120.0, 0.1, 13.89, 1.5)
+    assert np.all(np.abs(np.diff(v, axis=1)) <= 0.15 + 1e-9) and v.min() >= 0 and v.max() <= 13.89 + 1e-9
+    assert np.allclose(np.diff(s, axis=1), v[:, 1:] * 0.1)  # the simulator's integration
+    assert np.all(s[:, -1] > 120.0)  # every row runs until it has left the route
+    for row, (w, at) in enumerate(zip(hold, ramp)):
+        changed = np.argmax(v[row] == w) if w != 10.0 else 0
+        before = (np.arange(v.shape[1]) > changed) & (s[row] < at)
+        assert np.all(v[row][np.r_[False, before[:-1]]] == w)  # held until the front passes the ramp start
+        assert v[row, -1] == 13.89  # and then up to v_max
+
+
+def test_stop_and_go_stands_before_its_stop_and_leaves_from_rest():
+    v, s, stand = stop_and_go(10.0, 10.0, 60.0, 120.0, 0.1, 13.89, 1.5)
+    assert v[stand] == 0 and s[stand] <= 60.0 and 60.0 - s[stand] < 10.0 * 0.1 + 1e-9
+    assert np.all(np.abs(np.diff(v)) <= 0.15 + 1e-9) and np.allclose(np.diff(s), v[1:] * 0.1)
+    assert v[stand + 1] == pytest.approx(0.15) and s[-1] > 120.0
+    assert stop_and_go(40.0, 10.0, 60.0, 120.0, 0.1, 13.89, 1.5) is None  # 33 m of braking, 20 m left
+    v, s, stand = stop_and_go(30.0, 0.0, 60.0, 120.0, 0.1, 13.89, 1.5)  # one standing waits where it is
+    assert stand == 0 and s[0] == 30.0 and v[1] == pytest.approx(0.15)
+
+
+def test_free_shifts_finds_the_first_time_a_set_of_cells_is_free():
+    table = ReservationTable(n_tiles=3)
+    table.reserve(np.arange(10, 20), np.full(10, 1), vehicle=0)
+    steps, tiles = np.array([5, 6, 7]), np.array([1, 1, 2])
+    free = table.free_shifts(steps, tiles, np.arange(20))
+    assert free.tolist() == [True] * 4 + [False] * 11 + [True] * 5  # shifts 4..14 put a tile-1 cell on 10..19
 
 
 def test_reservation_conflicts_only_where_cells_meet():
@@ -53,12 +85,23 @@ def test_bad_aim_values_are_refused():
         AimConfig(tile_m=0)
     with pytest.raises(ConfigError, match="aim.approach_decel_mps2"):
         AimConfig(approach_decel_mps2=-1.0)
+    with pytest.raises(ConfigError, match="aim.arrival_speed_fractions"):
+        AimConfig(arrival_speed_fractions=(1.0, 1.2))
+    with pytest.raises(ConfigError, match="aim.offer_speed_step_mps"):
+        AimConfig(offer_speed_step_mps=0.0)
+
+
+def test_the_paper_preset_keeps_the_buffers_and_drops_the_offers():
+    paper = AimConfig(static_buffer_m=0.5, time_buffer_edge_s=0.3).fcfs()
+    assert not paper.offers and paper.retry_interval_s == 0.5
+    assert paper.static_buffer_m == 0.5 and paper.time_buffer_edge_s == 0.3
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("controller", ["aim", "aim-replan"])
+@pytest.mark.parametrize("controller,vehicles", [("aim", 3), ("aim", 5), ("aim", 8), ("aim", 12), ("aim-fcfs", 5),
+                                                 ("aim-fcfs", 12), ("aim-replan", 3), ("aim-replan", 5),
+                                                 ("aim-replan", 8)])
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
-@pytest.mark.parametrize("vehicles", [3, 5, 8])
 def test_aim_is_collision_free_and_never_stuck(network, vehicles, controller):
     job = SimulateJob(controller=controller, scenarios=60, seed=11, env=EnvConfig(network=network),
                       scenario=ScenarioConfig(n_vehicles=vehicles))
@@ -94,11 +137,12 @@ def test_replanning_aim_acts_on_the_state_alone():
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("controller", ["aim", "aim-replan"])
+@pytest.mark.parametrize("controller", ["aim-fcfs", "aim-replan"])
 def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
-    # With approach_decel_mps2 half the limit, most braking is gentle (AIM's own brakes at the limit),
-    # and the manager still lets everyone through without a collision.
-    from aim.manager import AimController, AimReplanController
+    # With approach_decel_mps2 half the limit, most braking is gentle (the paper's AIM brakes at the
+    # limit), and the manager still lets everyone through without a collision. (`aim` itself rarely has
+    # a vehicle without a plan: its offers brake early, at the limit, from the request on.)
+    from aim.manager import AimFcfsController, AimReplanController
     from sumo_bridge.env import IntersectionEnv
     from sumo_bridge.episode import run_episode
     from sumo_bridge.scenarios import make_scenario
@@ -106,7 +150,7 @@ def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
     env = IntersectionEnv(EnvConfig(), "priority")
     hard_share = {}
     for decel in (0.0, 0.75):
-        kind = {"aim": AimController, "aim-replan": AimReplanController}[controller]
+        kind = {"aim-fcfs": AimFcfsController, "aim-replan": AimReplanController}[controller]
         manager = kind(AimConfig(approach_decel_mps2=decel))
         braking = []
         for index in range(20):
@@ -120,3 +164,21 @@ def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
         hard_share[decel] = float((braking < -1.0).mean())
     assert hard_share[0.0] > 0.8
     assert hard_share[0.75] < 0.5 * hard_share[0.0]
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("network", ["four_way", "three_way"])
+def test_offers_bring_aim_within_15_percent_of_the_optimal_schedule(network):
+    # The same scenarios under the optimal schedule, AIM with offers and the paper's AIM: offers answer
+    # a refusal with a later arrival, so fewer vehicles stop and episodes end sooner.
+    rows = {}
+    for controller in ("optimal", "aim", "aim-fcfs"):
+        job = SimulateJob(controller=controller, scenarios=60, seed=4, env=EnvConfig(network=network))
+        episodes, _ = simulate(job, workers=2, progress=False)
+        assert episodes["collision"].sum() == 0
+        rows[controller] = episodes
+    ratio = rows["aim"]["length_s"].mean() / rows["optimal"]["length_s"].mean()
+    assert ratio <= 1.15
+    assert rows["aim"]["length_s"].mean() < rows["aim-fcfs"]["length_s"].mean()
+    assert rows["aim"]["stopped_share"].mean() < rows["aim-fcfs"]["stopped_share"].mean()
+    assert 0 < rows["aim-fcfs"]["stopped_share"].mean() <= 1

@@ -1,4 +1,4 @@
-"""The Decision Transformer's shapes, causality and token order: pure torch, no SUMO."""
+"""The Decision Transformer's shapes, causality and token order, and the behaviour-cloning MLP: pure torch, no SUMO."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -6,7 +6,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from dt.model import DecisionTransformer, DTConfig, KVCache, dropout, keep_mask, state_features, window_mask
+from dt.model import (BCConfig, BehaviourCloning, DecisionTransformer, DTConfig, KVCache, dropout, keep_mask,
+                      state_features, window_mask)
 from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 
@@ -233,3 +234,27 @@ def test_the_training_attention_path_computes_what_the_fused_one_does(steps):
     x = inputs(b=2, k=steps)
     train_out = m.train()(*x)
     assert torch.allclose(train_out, m.eval()(*x), atol=1e-5)
+
+
+def test_behaviour_cloning_steps_compute_what_it_computes_on_the_whole_episode():
+    cfg = BCConfig(history_steps=4, hidden=32, layers=2, dropout=0.0)
+    m = BehaviourCloning(cfg).eval()
+    states = torch.randn(3, 12, cfg.state_dim)
+    whole = m(None, states, None, None)
+    cache, rows = m.new_cache(3), torch.arange(3)
+    stepped = torch.stack([m.step(cache, rows, None, states[:, t], None, None) for t in range(12)], dim=1)
+    assert torch.allclose(stepped, whole, atol=1e-6)
+    assert whole.abs().max() <= cfg.accel_limit_mps2
+    # it sees exactly its history: a state older than that changes nothing at step t
+    changed = states.clone()
+    changed[:, 2] += 5.0
+    later = m(None, changed, None, None)
+    assert torch.equal(later[:, 6:], whole[:, 6:]) and not torch.allclose(later[:, 2:6], whole[:, 2:6])
+    assert m(None, states, None, None, chunk=True).shape == (3, 12, 1, cfg.n_slots)
+
+
+def test_bad_bc_values_are_refused():
+    with pytest.raises(ConfigError, match="bc.history_steps"):
+        BCConfig(history_steps=0)
+    with pytest.raises(ConfigError, match="bc.dropout"):
+        BCConfig(dropout=1.0)

@@ -62,6 +62,33 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
     assert int(values["steps"]) > 100 and 0 <= float(values["mae_mps2"]) <= 3.0
 
 
+def test_behaviour_cloning_trains_on_the_same_pipeline_and_drives_sumo(tmp_path):
+    from dataclasses import asdict
+
+    from dt.model import BCConfig, BehaviourCloning
+    from dt.train import load_model, train
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(CONFIG)
+    exp = load_experiment(cfg)
+    generate(exp, tmp_path / "data", episodes=12, workers=1, progress=False)
+    bc, run = BCConfig(history_steps=4, hidden=16, layers=1), tmp_path / "bc"
+    train(bc, exp.train, tmp_path / "data", run, {"bc": asdict(bc), "train": asdict(exp.train)}, progress=False)
+    model, _, info = load_model(run)
+    assert info["kind"] == "bc" and isinstance(model, BehaviourCloning) and model.cfg == bc
+    out = tmp_path / "sim"
+    done = intersect("simulate", "--controller", "bc", "--model", str(run), "--scenarios", "4", "--batch", "2",
+                     "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert len(episodes) == 4 and (episodes["controller"] == "bc").all()
+    assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9 and (episodes["steps"] > 10).all()
+    # a model of one kind does not drive as the other: one line that names the one it is
+    wrong = intersect_here("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "2",
+                           "--out", str(tmp_path / "wrong"), "--no-progress")
+    assert wrong.returncode == 2 and wrong.stderr.count("\n") == 1 and "a 'bc' model" in wrong.stderr
+
+
 def test_imitation_of_a_missing_model_is_one_line(tmp_path):
     done = intersect_here("imitation", "--model", str(tmp_path / "none"), "--scenarios", "2")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "no trained model" in done.stderr

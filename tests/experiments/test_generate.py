@@ -167,22 +167,23 @@ def test_every_experiment_file_in_the_repo_validates():
 
 @pytest.mark.slow
 def test_the_replanning_expert_makes_its_own_data(tmp_path):
-    # Same scenarios, another expert: the AIM episodes differ, and aim-replan's crossings are quicker.
+    # Same scenarios, another expert: the AIM episodes differ; aim-replan's crossings are quicker than
+    # the paper-style manager's, and those of the default AIM (offers) quicker still.
     import numpy as np
 
     from dt.dataset import Dataset
 
     lengths = {}
-    for expert in ("aim", "aim-replan"):
+    for expert in ("aim-fcfs", "aim-replan", "aim"):
         path = tmp_path / f"{expert}.yaml"
         path.write_text(CONFIG.replace("collision_share: 0.25", "collision_share: 0.0") + f"  expert: {expert}\n")
         done = intersect("generate", "--config", str(path), "--episodes", "10", "--out", str(tmp_path / expert),
                          "--no-progress")
         assert done.returncode == 0, done.stderr
         lengths[expert] = Dataset(tmp_path / expert).lengths()
-    assert len(lengths["aim"]) == len(lengths["aim-replan"]) == 10
-    assert not np.array_equal(lengths["aim"], lengths["aim-replan"])
-    assert lengths["aim-replan"].sum() < lengths["aim"].sum()
+    assert len(lengths["aim-fcfs"]) == len(lengths["aim-replan"]) == len(lengths["aim"]) == 10
+    assert not np.array_equal(lengths["aim-fcfs"], lengths["aim-replan"])
+    assert lengths["aim"].sum() < lengths["aim-replan"].sum() < lengths["aim-fcfs"].sum()
 
 
 @pytest.mark.sumo

@@ -75,10 +75,14 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
         assert sorted(filtered["collision_share"]) == sorted(cfg.evaluate.collision_shares)
         assert (filtered["collision_rate"] == 0).all() and filtered["interventions"].between(0, 1).all()
         assert t1.loc[t1["controller"] == "aim", "interventions"].isna().all()
+        cloned = t1[t1["controller"] == "bc"]  # behaviour cloning beside every DT, on its data
+        assert sorted(cloned["collision_share"]) == sorted(cfg.evaluate.collision_shares)
+        assert (out / "model" / "bc" / "checkpoint" / "model.json").is_file()
+        assert "- model-bc: trained in" in summary
     if "IV" in cfg.evaluate.tables:
         t4 = pd.read_csv(out / "table_IV.csv")
         assert {"collisions_per_vehicle", "collisions_per_5_vehicles"} <= set(t4.columns)
-        assert "dt+filter" in set(t4["controller"])
+        assert {"dt+filter", "bc"} <= set(t4["controller"])
     if "II" in cfg.evaluate.tables:
         assert (out / "fig3_loss.png").is_file() and list((out / "fcd").glob("*.sumocfg"))
     resolved = yaml.safe_load((out / "config.yaml").read_text())
