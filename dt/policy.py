@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import state_features
+from dt.model import BC_KIND, DT_KIND, state_features
 from dt.train import load_model, model_folder
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation, stacked_states
@@ -176,7 +176,7 @@ class DTController:
     name = "dt"
     drives = True
     needs_model = True
-    model_kind = "dt"
+    model_kind = DT_KIND
     """The kind of trained model it is built from (`dt.model.MODEL_KINDS`)."""
     batched = True
     """`simulate` plays its episodes many at a time through `BatchedDT`, one forward pass for all."""
@@ -199,12 +199,12 @@ class BCController(DTController):
     """Behaviour cloning: the MLP of a run's `bc` model, through the same policy."""
 
     name = "bc"
-    model_kind = "bc"
+    model_kind = BC_KIND
 
 
 def check_kind(info: dict, kind: str, model_path: str | Path) -> None:
     """A model of the kind a controller drives with, or one line naming the one it is."""
-    found = info.get("kind", "dt")
+    found = info.get("kind", DT_KIND)
     if found != kind:
         raise ConfigError(f"the model at {model_path} is a '{found}' model, not a '{kind}' one "
                           f"(use --controller {found})")

@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from dt.dataset import Dataset
-from dt.model import MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features
+from dt.model import DT_KIND, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features
 from sumo_bridge.errors import ConfigError, SimulationError
 
 
@@ -270,7 +270,7 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[to
         raise ConfigError(f"no trained model at {path} (model.json missing)")
     try:
         info = json.loads(info_file.read_text())
-        model = build_model(MODEL_KINDS[info.get("kind", "dt")][0](**info["model"]))
+        model = build_model(MODEL_KINDS[info.get("kind", DT_KIND)][0](**info["model"]))
         model.load_state_dict(load_file(folder / "model.safetensors"))
         norm = Normaliser.from_json(info["normaliser"])
     except (OSError, ValueError, KeyError, TypeError, AttributeError, RuntimeError, ConfigError,
@@ -322,8 +322,9 @@ def train(model_cfg: DTConfig | BCConfig, cfg: TrainConfig, data_dir: Path, out:
         shutil.rmtree(out / "selected", ignore_errors=True)  # chosen among fewer iterations than there will be
     else:
         norm = Normaliser.from_dataset(data, cfg.normalisation_episodes, cfg.return_scale)
-    info = {"kind": kind_of(model_cfg), "model": asdict(model_cfg), "normaliser": norm.to_json(), "config": resolved_config,
-            "dataset": str(data_dir), "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
+    info = {"kind": kind_of(model_cfg), "model": asdict(model_cfg), "normaliser": norm.to_json(),
+            "config": resolved_config, "dataset": str(data_dir),
+            "dataset_checksums": [s["checksum"] for s in data.manifest["shards"]]}
     autocast = autocast_for(device, cfg.precision)
     steps = window_steps(model_cfg, cfg)
     total = cfg.iterations * cfg.steps_per_iteration

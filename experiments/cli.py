@@ -89,12 +89,15 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", type=Path, default=None, help="dataset folder (default: the config's)")
     gen.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
-    tr = sub.add_parser("train", help="train the Decision Transformer of an experiment file")
+    tr = sub.add_parser("train", help="train the Decision Transformer (or with --bc behaviour cloning) of an "
+                                      "experiment file")
     tr.add_argument("--config", type=Path, required=True, help="experiment YAML file")
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
     tr.add_argument("--workers", type=int, default=None,
                     help="SUMO worker processes for DAgger rollouts (default: all cores)")
+    tr.add_argument("--bc", action="store_true",
+                    help="train the behaviour-cloning MLP of the bc: section with the train: section instead")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     imi = sub.add_parser("imitation", help="compare a trained model with AIM step by step on AIM's own runs")
     imi.add_argument("--model", required=True, help="trained model folder")
@@ -198,6 +201,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
 def cmd_train(args: argparse.Namespace) -> None:
     from dataclasses import asdict
 
+    from dt.train import train
     from experiments.dagger import train_with_dagger
 
     cfg = load_experiment(args.config)
@@ -205,9 +209,13 @@ def cmd_train(args: argparse.Namespace) -> None:
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
     start = time.perf_counter()
     with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out:
-        info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
-                                 {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                                 workers=workers, progress=not args.no_progress, selection=cfg.selection)
+        if args.bc:  # as `intersect run` trains it: no selection, no DAgger
+            info = train(cfg.bc, cfg.train, data, out, {"bc": asdict(cfg.bc), "train": asdict(cfg.train)},
+                         progress=not args.no_progress)
+        else:
+            info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
+                                     {"model": asdict(cfg.model), "train": asdict(cfg.train)},
+                                     workers=workers, progress=not args.no_progress, selection=cfg.selection)
     rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
     where = out / "checkpoint"
     if "selected_iteration" in info:

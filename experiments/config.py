@@ -19,12 +19,12 @@ from aim.manager import AimConfig
 from dt.dataset import MAX_EPISODES
 from aim.safety import FilterConfig
 from experiments.dagger import DaggerConfig
-from experiments.registry import EXPERT, LEARNED_ROWS, TABLE_BASELINES, check_names
+from experiments.registry import EXPERT, LEARNED_ROWS, TABLE_BASELINES, check_names, traits
 from experiments.selection import SelectionConfig
 from experiments.simulate import MAX_SCENARIOS
 from experiments.tables import TABLES, needed_settings, needs_every_share
 from networks import NETWORKS
-from dt.model import BCConfig, DTConfig
+from dt.model import DT_KIND, BCConfig, DTConfig
 from dt.train import TrainConfig
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
@@ -86,8 +86,9 @@ class EvaluateConfig:
     baselines: tuple[str, ...] = TABLE_BASELINES
     """Measured beside the Decision Transformer in every table (any controller, `NAME+filter` too)."""
     dt_controllers: tuple[str, ...] = LEARNED_ROWS
-    """The rows of the trained model: 'dt' alone and behind the safety filter; the first one is the
-    model of Table II's groups and of the figures."""
+    """The rows of the run's trained models: 'dt' alone and behind the safety filter, and 'bc' (behaviour
+    cloning, trained beside each DT); the first one is the model of Table II's groups and of the
+    figures, and must be built from the DT."""
     continuous_remove_collided: bool = True
     """Table IV: a collision takes its vehicles out and the run goes on (per-vehicle rates); else it ends
     the run."""
@@ -131,7 +132,10 @@ class EvaluateConfig:
         if not self.dt_controllers:
             raise ConfigError("dt_controllers must name at least one controller built from the trained model")
         check_names(self.dt_controllers, "dt_controllers", lambda t: t.needs_model,
-                    "a controller built from the trained model (dt, dt+filter)")
+                    "a controller built from the run's trained models (dt, dt+filter, bc)")
+        if traits(self.dt_controllers[0]).model_kind != DT_KIND:
+            raise ConfigError(f"dt_controllers: the first, '{self.dt_controllers[0]}', must be built from the Decision "
+                              f"Transformer (dt or dt+filter): Table II's groups and the figures are its")
 
 
 @dataclass(frozen=True)
@@ -162,7 +166,8 @@ class ExperimentConfig:
                               f"(collision_free_per_combination x {_combinations(self):,} entry combinations, "
                               f"with collision_share more)")
         if self.bc.n_slots != self.model.n_slots or self.bc.accel_limit_mps2 != self.model.accel_limit_mps2:
-            raise ConfigError("bc.n_slots and bc.accel_limit_mps2 must equal model's")
+            raise ConfigError(f"bc.n_slots and bc.accel_limit_mps2 ({self.bc.n_slots}, {self.bc.accel_limit_mps2}) "
+                              f"must equal model's ({self.model.n_slots}, {self.model.accel_limit_mps2})")
         if self.model.n_slots != self.scenario.n_vehicles:
             raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
                               f"({self.scenario.n_vehicles})")

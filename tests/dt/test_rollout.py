@@ -63,19 +63,19 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
 
 
 def test_behaviour_cloning_trains_on_the_same_pipeline_and_drives_sumo(tmp_path):
-    from dataclasses import asdict
-
     from dt.model import BCConfig, BehaviourCloning
-    from dt.train import load_model, train
+    from dt.train import load_model
 
     cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(CONFIG)
-    exp = load_experiment(cfg)
-    generate(exp, tmp_path / "data", episodes=12, workers=1, progress=False)
-    bc, run = BCConfig(history_steps=4, hidden=16, layers=1), tmp_path / "bc"
-    train(bc, exp.train, tmp_path / "data", run, {"bc": asdict(bc), "train": asdict(exp.train)}, progress=False)
+    cfg.write_text(CONFIG + "bc:\n  history_steps: 4\n  hidden: 16\n  layers: 1\n")
+    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
+    run = tmp_path / "bc"
+    done = intersect("train", "--bc", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
+                     "--no-progress")
+    assert done.returncode == 0, done.stderr
     model, _, info = load_model(run)
-    assert info["kind"] == "bc" and isinstance(model, BehaviourCloning) and model.cfg == bc
+    assert info["kind"] == "bc" and isinstance(model, BehaviourCloning)
+    assert model.cfg == BCConfig(history_steps=4, hidden=16, layers=1) and info["iterations_done"] == 1
     out = tmp_path / "sim"
     done = intersect("simulate", "--controller", "bc", "--model", str(run), "--scenarios", "4", "--batch", "2",
                      "--out", str(out), "--no-progress")

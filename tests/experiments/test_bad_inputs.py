@@ -129,6 +129,12 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
                                  "episodes, more than the limit"),
     "batch beyond the limit": (_yaml("train:\n  batch_size: 1000000000\n"), "train.batch_size must be at most"),
     "evaluation beyond the limit": (_yaml("evaluate:\n  scenarios: 1000000000000\n"), "scenarios must be at most"),
+    # learned rows and AIM's offers
+    "behaviour cloning first": (_yaml("evaluate:\n  dt_controllers: [bc, dt]\n"),
+                                "the first, 'bc', must be built from the Decision Transformer"),
+    "no history for bc": (_yaml("bc:\n  history_steps: 0\n"), "bc.history_steps must be >= 1"),
+    "arrival faster than the limit": (_yaml("aim:\n  arrival_speed_fractions: [1.5]\n"),
+                                      "aim.arrival_speed_fractions must be a non-empty list of values in (0, 1]"),
     # malformed files
     "binary yaml": (_binary_yaml, "not a text file"),
     "duplicate section": (_yaml("train:\n  iterations: 1\ntrain:\n  iterations: 2\n"), "duplicate key 'train'"),
