@@ -121,7 +121,8 @@ def play_forward(pos_m: float, speed_mps: float, hold_until_m: float, route_leng
 
 
 def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_from_m: np.ndarray,
-                  route_length_m: float, dt_s: float, v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+                  route_length_m: float, dt_s: float, v_max_mps: float,
+                  accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
     """Speeds and positions (profiles x steps, step 0 now) of vehicles that change speed toward
     `hold_mps[c]` at the limit, hold it until the front passes `ramp_from_m[c]`, then accelerate at
     the limit up to v_max; rows run at least until each leaves the route. Same integration as the
@@ -248,6 +249,11 @@ class AimController:
         # A vehicle first asks on entering (its entry step); after a refusal, `retry_interval_s` later.
         self.next_request = [int(round(v.entry_time_s / dt)) for v in context.scenario.vehicles]
         self.retry_steps = max(1, int(round(self.cfg.retry_interval_s / dt)))
+        vmax = context.v_max_mps
+        w, u = np.meshgrid(np.arange(c.offer_speed_step_mps, vmax, c.offer_speed_step_mps),
+                           vmax * np.asarray(c.arrival_speed_fractions))
+        self._offer_holds, self._offer_arrivals = w[u > w], u[u > w]
+        """Each slow profile's hold speed and arrival speed (every hold of the grid with each arrival above it)."""
         self._next_ask_step = 0
 
     # ---- each step ---------------------------------------------------------------------------------
@@ -367,16 +373,14 @@ class AimController:
         """Hold speeds and ramp starts of every slow profile (each hold speed of the grid with each arrival
         speed above it), ordered by their arrival at the line, the faster arrival first on a tie (to the
         step, from the continuous-time profile); one per arrival step."""
-        ctx, c = self.ctx, self.cfg
+        ctx, w, u = self.ctx, self._offer_holds, self._offer_arrivals
         vmax, a, line = ctx.v_max_mps, ctx.accel_limit_mps2, route.box_entry_m
-        w, u = np.meshgrid(np.arange(c.offer_speed_step_mps, vmax, c.offer_speed_step_mps),
-                           vmax * np.asarray(c.arrival_speed_fractions))
-        w, u = w[u > w], u[u > w]
         ramp_from = line - (u * u - w * w) / (2 * a)
         changed_at = pos + np.abs(speed * speed - w * w) / (2 * a)
         ramp_at = np.maximum(changed_at, ramp_from)
         t = (np.abs(speed - w) / a + np.maximum(0.0, ramp_from - changed_at) / w
-             + np.array([accel_time_s(x, d, a, vmax) for x, d in zip(w.tolist(), np.maximum(0.0, line - ramp_at).tolist())]))
+             + np.array([accel_time_s(x, d, a, vmax)
+                         for x, d in zip(w.tolist(), np.maximum(0.0, line - ramp_at).tolist())]))
         arrive = np.floor(t / ctx.dt_s)
         order = np.lexsort((-u, arrive))
         order = order[np.r_[True, np.diff(arrive[order]) > 0]]
@@ -398,7 +402,8 @@ class AimController:
         for first in range(0, horizon + 1, 64):
             shifts = np.arange(first, min(first + 64, horizon + 1))
             for wait in shifts[self.table.free_shifts(steps, tiles, shifts)].tolist():
-                plan = Plan(step, np.insert(v, stand + 1, np.zeros(wait)), np.insert(s, stand + 1, np.full(wait, s[stand])))
+                plan = Plan(step, np.insert(v, stand + 1, np.zeros(wait)),
+                            np.insert(s, stand + 1, np.full(wait, s[stand])))
                 if self._spaced(i, plan) and self._clear_behind(i, plan):
                     return plan, (steps + wait, tiles)
                 tries -= 1

@@ -95,8 +95,10 @@ class Runner:
             self.say(f"dataset: {time.perf_counter() - start:.1f} s")
         return folder
 
-    def model_key(self, share: float) -> str:
+    def model_key(self, share: float, kind: str = DT_KIND) -> str:
         c = self.cfg
+        if kind == BC_KIND:
+            return config_hash({"dataset": self.dataset_key(), "bc": c.bc, "train": c.train, "share": share})
         key = {"dataset": self.dataset_key(), "model": c.model, "train": c.train, "share": share}
         if c.dagger.rounds:  # offline-only runs keep the keys they had before DAgger existed
             key["dagger"] = c.dagger
@@ -104,13 +106,17 @@ class Runner:
             key["selection"] = c.selection
         return config_hash(key)
 
-    def train_model(self, share: float, dataset: Path) -> Path:
+    def train_model(self, share: float, dataset: Path, kind: str = DT_KIND) -> Path:
+        """The model of `kind` for collision share `share`: the Decision Transformer (with its selection
+        or DAgger rounds), or behaviour cloning on the same data and budget (the same windows, batch
+        size, steps and seed of `train:`, its last iteration kept)."""
         from dt.dataset import Dataset
+        from dt.train import train
         from experiments.dagger import train_with_dagger
 
-        stage, sub = model_stage(self.cfg, share)
-        folder = self.out / sub
-        key = self.model_key(share)
+        stage, sub = model_stage(self.cfg, share, kind)
+        folder, c = self.out / sub, self.cfg
+        key = self.model_key(share, kind)
         if self._done(stage, key, folder / "checkpoint" / "model.json"):
             return folder
         self._start(stage, key, folder)
@@ -118,34 +124,18 @@ class Runner:
         collision_episodes = int(round(share * n_aim))
         folder.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
-        c = self.cfg
-        train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
-                          {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
-                          workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
-                          say=self.say, selection=c.selection, tell=self.tell)
+        if kind == BC_KIND:
+            train(c.bc, c.train, dataset, folder,
+                  {"bc": dataclasses.asdict(c.bc), "train": dataclasses.asdict(c.train)},
+                  progress=False, collision_episodes=collision_episodes)
+        else:
+            train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
+                              {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
+                              workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
+                              say=self.say, selection=c.selection, tell=self.tell)
         self._record(stage, key)
         self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")
-        return folder
-
-    def train_clone(self, share: float, dataset: Path) -> Path:
-        """Behaviour cloning on the DT's data and budget: the same windows, batch size, steps and seed
-        (`train:`), its last iteration kept (no selection, no DAgger)."""
-        from dt.dataset import Dataset
-        from dt.train import train
-
-        stage, sub = model_stage(self.cfg, share, BC_KIND)
-        folder, c = self.out / sub, self.cfg
-        key = config_hash({"dataset": self.dataset_key(), "bc": c.bc, "train": c.train, "share": share})
-        if self._done(stage, key, folder / "checkpoint" / "model.json"):
-            return folder
-        self._start(stage, key, folder)
-        n_aim = Dataset(dataset, verify=False).manifest["episodes"][EXPERT_SOURCE]
-        start = time.perf_counter()
-        train(c.bc, c.train, dataset, folder, {"bc": dataclasses.asdict(c.bc), "train": dataclasses.asdict(c.train)},
-              progress=False, collision_episodes=int(round(share * n_aim)))
-        self._record(stage, key)
-        self.say(f"{stage}: trained in {time.perf_counter() - start:.1f} s")
         return folder
 
     def evaluate(self, ev: Evaluation, pool: ProcessPoolExecutor | None = None) -> pd.DataFrame:
@@ -176,8 +166,7 @@ def run_experiment(path: Path | str, out: Path | None = None, workers: int | Non
     dataset = runner.make_dataset()
     ev = cfg.evaluate
     shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if needs_every_share(cfg) else ())])
-    trainers = {DT_KIND: runner.train_model, BC_KIND: runner.train_clone}
-    models = {share: {kind: trainers[kind](share, dataset) for kind in model_kinds(cfg)} for share in shares}
+    models = {share: {kind: runner.train_model(share, dataset, kind) for kind in model_kinds(cfg)} for share in shares}
     with worker_pool(runner.workers) as pool:  # the evaluations share worker processes
         frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, needed_settings(cfg), models)}
     report.write(cfg, out, frames, models[ev.model_share][DT_KIND], runner)

@@ -78,7 +78,7 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
         cloned = t1[t1["controller"] == "bc"]  # behaviour cloning beside every DT, on its data
         assert sorted(cloned["collision_share"]) == sorted(cfg.evaluate.collision_shares)
         assert (out / "model" / "bc" / "checkpoint" / "model.json").is_file()
-        assert "- model-bc: trained in" in summary
+        assert "- model-bc: trained on " in summary
     if "IV" in cfg.evaluate.tables:
         t4 = pd.read_csv(out / "table_IV.csv")
         assert {"collisions_per_vehicle", "collisions_per_5_vehicles"} <= set(t4.columns)
