@@ -145,6 +145,33 @@ def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_fro
     return v, s
 
 
+def offer_grid(v_max_mps: float, speed_step_mps: float,
+               arrival_fractions: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The hold speed and arrival speed of each slow profile an offer may choose: every hold speed of the
+    grid (`speed_step_mps` up to v_max) with each arrival speed above it."""
+    w, u = np.meshgrid(np.arange(speed_step_mps, v_max_mps, speed_step_mps),
+                       v_max_mps * np.asarray(arrival_fractions))
+    return w[u > w], u[u > w]
+
+
+def slow_choices(pos_m: float, speed_mps: float, line_m: float, holds_mps: np.ndarray, arrivals_mps: np.ndarray,
+                 dt_s: float, v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hold speeds and ramp starts of the slow profiles of `offer_grid` from (pos, speed), ordered by their
+    arrival at `line_m`, the faster arrival first on a tie (to the step, from the continuous-time
+    profile); one per arrival step."""
+    w, u, a = holds_mps, arrivals_mps, accel_mps2
+    ramp_from = line_m - (u * u - w * w) / (2 * a)
+    changed_at = pos_m + np.abs(speed_mps * speed_mps - w * w) / (2 * a)
+    ramp_at = np.maximum(changed_at, ramp_from)
+    t = (np.abs(speed_mps - w) / a + np.maximum(0.0, ramp_from - changed_at) / w
+         + np.array([accel_time_s(x, d, a, v_max_mps)
+                     for x, d in zip(w.tolist(), np.maximum(0.0, line_m - ramp_at).tolist())]))
+    arrive = np.floor(t / dt_s)
+    order = np.lexsort((-u, arrive))
+    order = order[np.r_[True, np.diff(arrive[order]) > 0]]
+    return w[order], ramp_from[order]
+
+
 def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m: float, dt_s: float,
                 v_max_mps: float, accel_mps2: float) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Speeds and positions of a vehicle that holds its speed, brakes at the limit to stand still at or
@@ -172,23 +199,24 @@ class ReservationTable:
     def __init__(self, n_tiles: int, steps: int = 2048) -> None:
         self.owner = np.full((steps, n_tiles), -1, dtype=np.int16)
 
-    def _ensure(self, last_step: int) -> None:
+    def ensure(self, last_step: int) -> None:
+        """Grow the table to hold steps up to `last_step`."""
         if last_step >= self.owner.shape[0]:
             more = np.full((max(last_step + 1, 2 * self.owner.shape[0]) - self.owner.shape[0], self.owner.shape[1]),
                            -1, dtype=np.int16)
             self.owner = np.vstack([self.owner, more])
 
     def is_free(self, steps: np.ndarray, tiles: np.ndarray) -> bool:
-        self._ensure(int(steps.max(initial=0)))
+        self.ensure(int(steps.max(initial=0)))
         return bool(np.all(self.owner[steps, tiles] < 0))
 
     def free_shifts(self, steps: np.ndarray, tiles: np.ndarray, shifts: np.ndarray) -> np.ndarray:
         """Which of `shifts` leave every cell (step + shift, tile) free."""
-        self._ensure(int(steps.max(initial=0) + shifts.max(initial=0)))
+        self.ensure(int(steps.max(initial=0) + shifts.max(initial=0)))
         return np.all(self.owner[steps[None, :] + shifts[:, None], tiles[None, :]] < 0, axis=1)
 
     def reserve(self, steps: np.ndarray, tiles: np.ndarray, vehicle: int) -> None:
-        self._ensure(int(steps.max(initial=0)))
+        self.ensure(int(steps.max(initial=0)))
         self.owner[steps, tiles] = vehicle
 
 
@@ -249,11 +277,8 @@ class AimController:
         # A vehicle first asks on entering (its entry step); after a refusal, `retry_interval_s` later.
         self.next_request = [int(round(v.entry_time_s / dt)) for v in context.scenario.vehicles]
         self.retry_steps = max(1, int(round(self.cfg.retry_interval_s / dt)))
-        vmax = context.v_max_mps
-        w, u = np.meshgrid(np.arange(c.offer_speed_step_mps, vmax, c.offer_speed_step_mps),
-                           vmax * np.asarray(c.arrival_speed_fractions))
-        self._offer_holds, self._offer_arrivals = w[u > w], u[u > w]
-        """Each slow profile's hold speed and arrival speed (every hold of the grid with each arrival above it)."""
+        self._offer_holds, self._offer_arrivals = offer_grid(context.v_max_mps, c.offer_speed_step_mps,
+                                                             c.arrival_speed_fractions)
         self._next_ask_step = 0
 
     # ---- each step ---------------------------------------------------------------------------------
@@ -357,7 +382,8 @@ class AimController:
         granted = self._granted(i, Plan(step, v, s))
         if granted is not None or pos >= route.box_entry_m:
             return granted
-        hold, ramp_from = self._slow_choices(pos, speed, route)
+        hold, ramp_from = slow_choices(pos, speed, route.box_entry_m, self._offer_holds, self._offer_arrivals,
+                                       ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
         for first in range(0, len(hold), _OFFER_CHUNK):
             rows = slice(first, first + _OFFER_CHUNK)
             v, s = slow_profiles(pos, speed, hold[rows], ramp_from[rows], route.length_m, ctx.dt_s, ctx.v_max_mps,
@@ -368,23 +394,6 @@ class AimController:
                 if granted is not None:
                     return granted
         return self._stop_and_go(i, pos, speed, step)
-
-    def _slow_choices(self, pos: float, speed: float, route) -> tuple[np.ndarray, np.ndarray]:
-        """Hold speeds and ramp starts of every slow profile (each hold speed of the grid with each arrival
-        speed above it), ordered by their arrival at the line, the faster arrival first on a tie (to the
-        step, from the continuous-time profile); one per arrival step."""
-        ctx, w, u = self.ctx, self._offer_holds, self._offer_arrivals
-        vmax, a, line = ctx.v_max_mps, ctx.accel_limit_mps2, route.box_entry_m
-        ramp_from = line - (u * u - w * w) / (2 * a)
-        changed_at = pos + np.abs(speed * speed - w * w) / (2 * a)
-        ramp_at = np.maximum(changed_at, ramp_from)
-        t = (np.abs(speed - w) / a + np.maximum(0.0, ramp_from - changed_at) / w
-             + np.array([accel_time_s(x, d, a, vmax)
-                         for x, d in zip(w.tolist(), np.maximum(0.0, line - ramp_at).tolist())]))
-        arrive = np.floor(t / ctx.dt_s)
-        order = np.lexsort((-u, arrive))
-        order = order[np.r_[True, np.diff(arrive[order]) > 0]]
-        return w[order], ramp_from[order]
 
     def _stop_and_go(self, i: int, pos: float, speed: float, step: int) -> tuple[Plan, tuple] | None:
         """Stop before the line and leave it at the earliest time whose cells are free and that keeps

@@ -8,8 +8,10 @@ The invariant, checked for the state after every step. Each driving vehicle is e
 - committed: it holds a reservation (tiles x steps, with AIM's static and time buffers) of every
   position between the two edges of its tube: the fast edge, full acceleration from where it committed
   (noise at its bound on every step), and the slow edge, `commit_min_accel_mps2` from there until it
-  has cleared the box's tiles, then that speed held after a pause of `exit_slack_s`. It is inside its
-  tube, and the tubes of vehicles on a shared lane keep their spacing.
+  has cleared the box's tiles, then that speed held after a pause of `exit_slack_s`. Or, offered when
+  that tube was refused (no noise), both edges are one of AIM's slow profiles from where it committed
+  (the slow edge with the same pause once the box is cleared).
+  It is inside its tube, and the tubes of vehicles on a shared lane keep their spacing.
 
 A free vehicle never enters the box and a committed one only inside a tube no other tube overlaps, so
 no two footprints meet while the invariant holds. Why the filter can always keep it:
@@ -21,7 +23,18 @@ no two footprints meet while the invariant holds. Why the filter can always keep
   form an interval; the filter keeps the proposal if it lies inside and otherwise moves it to the
   nearer end (the least change);
 - a free vehicle whose proposal would carry it past the point from which it can still stop asks for a
-  reservation of its tube from where it is, and goes on unchanged when it gets one.
+  reservation of its tube from where it is, and goes on unchanged when it gets one;
+- an offered profile is followed exactly (its accelerations are within the limits, and the simulator
+  integrates as it was built), and it never falls behind the vehicle's braking future, which is what
+  the vehicles behind it were kept clear of: committing to it keeps them free. The next entrant was
+  kept clear of i accelerating away, which a slow profile need not do: a profile is offered only if
+  the entrant can stop behind it from its entry.
+  At the point from which it can still stop, the alternative to a profile is braking at the limit,
+  which leaves the vehicles behind less room than any profile does.
+- `early_offers` (off by default: it overrides proposals that keep the invariant, so the filter is
+  then no longer least restrictive) gives the last vehicle on its arm its earliest free profile as
+  soon as its tube is refused, slowing early and gently as AIM's own requests do. Only the last: a
+  slow profile ahead of a free vehicle could squeeze it between the profile and the next entrant.
 
 Liveness: a committed vehicle's slow edge leaves the route in bounded time, and its reservation goes
 with it (a tile's cells are given back as soon as the vehicle has passed them), so a free vehicle that
@@ -45,12 +58,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aim.manager import ReservationTable
+from aim.manager import ReservationTable, offer_grid, slow_choices, slow_profiles
 from aim.tiles import network_coverage
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
 FILTER_SUFFIX = "+filter"
+_OFFER_CHUNK = 32
+"""Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +92,19 @@ class FilterConfig:
     sample_m: float = 0.05
     commit_retry_s: float = 0.2
     """A free vehicle refused a reservation asks again after this long [s]."""
+    offers: bool = True
+    """Without velocity noise, a free vehicle refused the tube of accelerating is offered the earliest
+    free of AIM's slow profiles instead (slow to a hold speed at the limit, hold it, accelerate so as
+    to reach the line at one of `arrival_speed_fractions` x v_max), then follows it exactly: its tube
+    is that one trajectory. Under noise a single trajectory cannot be followed, so none is offered."""
+    early_offers: bool = False
+    """With offers, the last vehicle on its arm, free, is offered a profile as soon as its accelerating
+    tube is refused, not only when its proposal would pass the point from which it can still stop.
+    Shorter episodes, but no longer least restrictive: it overrides proposals that keep the invariant."""
+    offer_speed_step_mps: float = 0.5
+    """Spacing of the hold speeds an offer may slow to, from this up to v_max [m/s]."""
+    arrival_speed_fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
+    """Speeds, as fractions of v_max, at which an offered profile reaches the entry line."""
     noise_sigmas: float = 4.0
     """Under velocity noise the braking distances and the slow edge keep this many standard deviations
     of the noise's spread (independent draws each step) beyond their values at the noise's bound."""
@@ -85,7 +113,10 @@ class FilterConfig:
     already counted as infeasible."""
 
     def __post_init__(self) -> None:
-        for name in ("tile_m", "sample_m", "commit_retry_s", "commit_min_accel_mps2"):
+        if not self.arrival_speed_fractions or any(not 0 < f <= 1 for f in self.arrival_speed_fractions):
+            raise ConfigError(f"filter.arrival_speed_fractions must be a non-empty list of values in (0, 1], "
+                              f"got {list(self.arrival_speed_fractions)}")
+        for name in ("tile_m", "sample_m", "commit_retry_s", "commit_min_accel_mps2", "offer_speed_step_mps"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"filter.{name} must be > 0, got {getattr(self, name)}")
         for name in ("commit_slack_s", "exit_slack_s", "noise_sigmas", "stop_margin_m", "follow_gap_m", "static_buffer_m", "time_buffer_inner_s",
@@ -189,15 +220,21 @@ class Tube:
     `start`, `start` + 1, ... (both run until the slow edge has left the route). `lo_speed[k]` bounds
     the slow edge from step k on: it never moves on faster than full acceleration from that speed."""
 
-    __slots__ = ("start", "hi", "lo", "lo_speed", "end")
+    __slots__ = ("start", "hi", "lo", "lo_speed", "end", "offered", "hi_list", "lo_list", "lo_speed_list")
 
-    def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray) -> None:
+    def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray,
+                 offered: bool = False) -> None:
         n = max(len(hi), len(lo))
         self.start = start
+        self.offered = offered
+        """One of the slow profiles, offered when accelerating was refused."""
         self.hi = _padded(hi, n)
         self.lo = _padded(lo, n)
         self.lo_speed = lo_speed
         self.end = start + n - 1
+        self.hi_list, self.lo_list = self.hi.tolist(), self.lo.tolist()
+        self.lo_speed_list = lo_speed.tolist()
+        """The edges as lists, for the per-step checks in plain floats."""
 
     def at(self, step: int, n: int, edge: str) -> np.ndarray:
         """`n` positions of one edge from `step`; NaN where the tube has ended (the vehicle is gone)."""
@@ -247,12 +284,16 @@ class Supervisor:
         """Per committed vehicle, its reserved cell ranges by stretch end: (end [m], tile, first step,
         last step), sorted by end, and how many of them have been given back."""
         self.released = [0] * n
+        self.release_at = [math.inf] * n
+        """Per committed vehicle, the end of the next stretch whose cells it gives back [m]."""
         self.stats = Stats()
         self.spacing_m = ctx.vehicle_length_m + self.cfg.follow_gap_m
         self.slack_steps = int(round(self.cfg.commit_slack_s / ctx.dt_s))
         self.entry_steps = [int(round(v.entry_time_s / ctx.dt_s)) for v in ctx.scenario.vehicles]
         self.next_commit = [0] * n
         self.retry_steps = max(1, int(round(self.cfg.commit_retry_s / ctx.dt_s)))
+        self.offer_holds, self.offer_arrivals = offer_grid(ctx.v_max_mps, c.offer_speed_step_mps,
+                                                           c.arrival_speed_fractions)
         self._flagged: set[int] = set()
 
     # ---- each step ---------------------------------------------------------------------------------
@@ -298,6 +339,7 @@ class Supervisor:
             if arm in last:
                 out[i] = last[arm]
             last[arm] = i
+        self._followed = set(out.values())
         self._entrants = {}
         for j, st in enumerate(obs.status_codes):
             arm = routes[j].origin
@@ -312,9 +354,14 @@ class Supervisor:
         stop_max = self._stop_bound(i, self._line(i))
         lead_ok = leader is None or self._behind_one(i, leader, a_p)
         low_ok = entrant is None or self._ahead_of_entrant(i, entrant, a_p)
+        front_free = leader is None or self.tubes[leader] is not None
+        if (self.cfg.early_offers and front_free and i not in self._followed and self._offering()
+                and self._step >= self.next_commit[i] and self._fits(i, self._accelerating_tube(i)) is None):
+            self.next_commit[i] = self._step + self.retry_steps
+            if self._offer(i):  # it would have to wait: the earliest free profile, from here
+                return self._committed_accel(i, a_p)
         if a_p <= stop_max and lead_ok and low_ok:
             return a_p
-        front_free = leader is None or self.tubes[leader] is not None
         if front_free and a_p > stop_max and self._step >= self.next_commit[i]:
             if self._commit(i):
                 return self._committed_accel(i, a_p)
@@ -488,43 +535,54 @@ class Supervisor:
     def _committed_accel(self, i: int, a_p: float) -> float:
         lim, tube = self.ctx.accel_limit_mps2, self.tubes[i]
         k = self._step + 1 - tube.start
+        a_hi = self._fast_bound(i, tube, k) if tube.offered else math.inf  # else: full acceleration
+        a_p = max(a_hi, -lim) if a_p > a_hi + 1e-9 else a_p  # an offered profile's fast edge is itself
+        quick = self._keeps_tube_quick(i, a_p, tube, k)
         lo = tube.lo[k:]
         ok = lambda a: self._keeps_tube(i, np.asarray(a, dtype=float), tube, k, lo)
-        quick = self._keeps_tube_quick(i, a_p, tube, k, lo)
         if quick or quick is None and ok([a_p])[0]:
             return a_p
         a_min = self._least_keeping(i, tube, k, lo)
         a_min = min(max(a_p, a_min), lim) if a_min <= lim + 1e-5 else a_min
-        if a_min <= lim and self._keeps_tube_quick(i, a_min, tube, k, lo):  # the bound settles it
+        if a_min <= lim and self._keeps_tube_quick(i, a_min, tube, k):  # the bound settles it
             return a_min
         grid = np.linspace(a_p, lim, 33)
         good = ok(grid)
         if not good[-1]:
             self._flag(i)
-            return lim
+            return max(min(lim, a_hi), -lim)
         j = int(np.argmax(good))
         fine = np.linspace(grid[j - 1], grid[j], 17)
         return float(fine[int(np.argmax(ok(fine)))])
 
-    def _keeps_tube_quick(self, i: int, a: float, tube: Tube, k: int, lo: np.ndarray) -> bool | None:
+    def _fast_bound(self, i: int, tube: Tube, k: int) -> float:
+        """The largest acceleration that keeps i behind its fast edge next step (fastest noise); inf once
+        the edge has left the route."""
+        ctx, obs, hi = self.ctx, self._obs, tube.hi_list
+        if k >= len(hi) or hi[k] >= ctx.routes[i].length_m:
+            return math.inf
+        return ((hi[k] - obs.route_pos[i]) / ctx.dt_s / (1.0 + ctx.speed_noise) - obs.speed[i]) / ctx.dt_s
+
+    def _keeps_tube_quick(self, i: int, a: float, tube: Tube, k: int) -> bool | None:
         """`_keeps_tube` for one acceleration without arrays where a bound settles it (None: it does not).
         Beyond its slack the slow edge moves on no faster than full acceleration from `lo_speed`, so i,
         from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
-        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
+        ctx, u, obs, hi, lo_list = self.ctx, self.ctx.speed_noise, self._obs, tube.hi_list, tube.lo_list
         dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
         fast = obs.route_pos[i] + next_speed(obs.speed[i], a, dt, vmax, u) * dt
-        if k < len(tube.hi) and tube.hi[k] < ctx.routes[i].length_m and fast > tube.hi[k] + 1e-6:
+        if k < len(hi) and hi[k] < ctx.routes[i].length_m and fast > hi[k] + 1e-6:
             return False
-        if len(lo) == 0:
+        if k >= len(lo_list):
             return True
+        lo0 = lo_list[k]
         s1, v1 = self._one_step(i, a, -u)
-        if s1 < lo[0] - 1e-9:
+        if s1 < lo0 - 1e-9:
             return False
-        edge_speed = tube.lo_speed[min(k, len(tube.lo_speed) - 1)]
+        edge_speed = tube.lo_speed_list[min(k, len(tube.lo_speed_list) - 1)]
         if v1 >= edge_speed - 1e-9:
             return True
         lag = _lag_m(v1, lim, dt, vmax) - _lag_m(edge_speed, lim, dt, vmax)
-        return True if s1 - lo[0] >= (1.0 - u) * lag + 1e-9 else None
+        return True if s1 - lo0 >= (1.0 - u) * lag + 1e-9 else None
 
     def _least_keeping(self, i: int, tube: Tube, k: int, lo: np.ndarray) -> float:
         """The least acceleration `_keeps_tube_quick` accepts (its position and lag bounds both rise with
@@ -534,8 +592,8 @@ class Supervisor:
         s, v = obs.route_pos[i], obs.speed[i]
         if len(lo) == 0:
             return -lim
-        edge = tube.lo_speed[min(k, len(tube.lo_speed) - 1)]
-        room = s - lo[0] + (1.0 - u) * _lag_m(edge, lim, dt, vmax)
+        edge, lo0 = tube.lo_speed_list[min(k, len(tube.lo_speed_list) - 1)], tube.lo_list[k]
+        room = s - lo0 + (1.0 - u) * _lag_m(edge, lim, dt, vmax)
         low, high = 0.0, edge
         if room + high * dt - (1.0 - u) * _lag_m(high, lim, dt, vmax) < 1e-6:
             need = high
@@ -544,7 +602,7 @@ class Supervisor:
                 mid = (low + high) / 2
                 low, high = (low, mid) if room + mid * dt - (1.0 - u) * _lag_m(mid, lim, dt, vmax) >= 1e-6 else (mid, high)
             need = high
-        need = max(need + 1e-7, (lo[0] - s) / dt + 1e-7, 0.0)
+        need = max(need + 1e-7, (lo0 - s) / dt + 1e-7, 0.0)
         return (need / (1.0 - u) - v) / dt
 
     def _keeps_tube(self, i: int, a: np.ndarray, tube: Tube, k: int, lo: np.ndarray) -> np.ndarray:
@@ -572,8 +630,19 @@ class Supervisor:
         return ok
 
     def _commit(self, i: int) -> bool:
-        """Reserve i's tube from where it is now, if no tile of it is held then and it keeps its spacing
-        to the committed vehicles it shares a lane with."""
+        """Reserve i's tube of accelerating from where it is now; failing that (with offers, no noise), the
+        earliest free of the slow profiles."""
+        if self._take(i, self._accelerating_tube(i)):
+            return True
+        return self._offering() and self._offer(i)
+
+    def _offering(self) -> bool:
+        """Whether refused vehicles get profiles: offers on, and no noise (a profile is one trajectory)."""
+        return self.cfg.offers and self.ctx.speed_noise == 0
+
+    def _accelerating_tube(self, i: int) -> Tube:
+        """From where i is now: full acceleration (noise at its bound) on the fast edge, and on the slow
+        edge `commit_min_accel_mps2` until the box's tiles are cleared, then that speed after a pause."""
         ctx, u, route = self.ctx, self.ctx.speed_noise, self.ctx.routes[i]
         s, v, step = self._obs.route_pos[i], self._obs.speed[i], self._step
         a, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
@@ -591,17 +660,94 @@ class Supervisor:
         n = max(len(slow), len(brake))
         lo = np.maximum(_padded(slow, n), _padded(brake, n))
         lo_speed = np.maximum(_padded(slow_speed, n), v)
-        tube = Tube(step, hi, lo, lo_speed)
-        cells, held = self._cells(i, tube)
-        if not self.table.is_free(*cells):
+        return Tube(step, hi, lo, lo_speed)
+
+    def _offer(self, i: int) -> bool:
+        """Reserve the first free of i's slow profiles in the order of their arrival at the line, each a
+        tube of one trajectory; built a few at a time, so an early grant builds few."""
+        ctx, route = self.ctx, self.ctx.routes[i]
+        s, v = self._obs.route_pos[i], self._obs.speed[i]
+        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
+        hold, ramp_from = slow_choices(s, v, route.box_entry_m, self.offer_holds, self.offer_arrivals, dt, vmax, lim)
+        for first in range(0, len(hold), _OFFER_CHUNK):
+            rows = slice(first, first + _OFFER_CHUNK)
+            speeds, pos = slow_profiles(s, v, hold[rows], ramp_from[rows], route.length_m, dt, vmax, lim)
+            free = self._free_rows(i, pos)
+            for w, p in zip(speeds[free], pos[free]):
+                last = int(np.searchsorted(p, route.length_m, side="right")) + 1
+                if self._clear_for_entrant(i, p[:last]) and self._take(i, self._profile_tube(i, p[:last], w[:last])):
+                    return True
+        return False
+
+    def _free_rows(self, i: int, pos: np.ndarray) -> np.ndarray:
+        """For each profile (rows of positions from now, both edges the profile up to the box's exit):
+        whether none of its cells (`_cells`) is held, for all rows at once through running counts of the
+        held cells of i's tiles."""
+        cover, step, n = self.cover[i], self._step, pos.shape[1]
+        live = cover.s_out_m >= pos[0, 0]
+        tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+        k_in = np.array([np.searchsorted(row, s_in, side="left") for row in pos]) - 1
+        k_out = np.minimum(np.array([np.searchsorted(row, s_out, side="left") for row in pos]), n - 1)
+        pad = self.buffer_steps[tiles]
+        first = step + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
+        last = step + np.ceil(k_out + pad).astype(np.int64)
+        base, top = int(first.min()), int(last.max())
+        self.table.ensure(top)
+        held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
+                               np.cumsum(self.table.owner[base:top + 1, tiles] >= 0, axis=0)))
+        cols = np.arange(len(tiles))
+        return np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+
+    def _profile_tube(self, i: int, pos: np.ndarray, speed: np.ndarray) -> Tube:
+        """An offered profile as a tube: both edges the profile, except that once the box's tiles are
+        cleared the slow edge pauses for `exit_slack_s` (freedom on the exit lane, no tile time)."""
+        c = min(int(np.searchsorted(pos, self.cover[i].last_s_m, side="left")), len(pos) - 1)
+        pause = int(round(self.cfg.exit_slack_s / self.ctx.dt_s))
+        lo = np.concatenate((pos[:c + 1], np.full(pause, pos[c]), pos[c + 1:]))
+        lo_speed = np.concatenate((speed[:c + 1], np.full(pause, speed[c]), speed[c + 1:]))
+        return Tube(self._step, pos, lo, lo_speed, offered=True)
+
+    def _clear_for_entrant(self, i: int, profile: np.ndarray) -> bool:
+        """The next vehicle to enter i's arm behind it (at its scenario time, or in continuous flow once
+        i has passed the entry gate) can stop a spacing behind the profile braking at the limit from its
+        entry. A free i was kept able to get that far ahead by accelerating; a slow profile gives that up."""
+        e, ctx = self._entrants.get(i), self.ctx
+        if e is None:
+            return True
+        if ctx.continuous:
+            delay = int(np.argmax(profile >= ctx.entry_gate_m)) if profile[-1] >= ctx.entry_gate_m else len(profile)
+        else:
+            delay = max(self.entry_steps[e] - self._step, 0)
+        rest = profile[delay:]
+        if not len(rest):
+            return True
+        brake = brake_positions(ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps, ctx.accel_limit_mps2,
+                                ctx.dt_s, 1.0)
+        reach = _padded(np.concatenate(([ctx.entry_pos_m], brake)), len(rest))[:len(rest)]
+        return bool(np.all(rest - self.spacing_m >= reach - 1e-9))
+
+    def _take(self, i: int, tube: Tube) -> bool:
+        """Reserve `tube` for i if it `_fits`."""
+        fit = self._fits(i, tube)
+        if fit is None:
             return False
-        for j, other in enumerate(self.tubes):
-            if other is not None and j != i and self._obs.status_codes[j] == DRIVING and not self._spaced(i, tube, j, other):
-                return False
+        cells, held = fit
         self.tubes[i] = tube
         self.table.reserve(*cells, i)
         self.held[i] = held
+        self.release_at[i] = float(held[0][0]) if len(held[0]) else -math.inf
         return True
+
+    def _fits(self, i: int, tube: Tube) -> tuple | None:
+        """The cells of `tube` (`_cells`) if no tile of it is held then and it keeps its spacing to the
+        committed vehicles i shares a lane with; else None."""
+        cells, held = self._cells(i, tube)
+        if not self.table.is_free(*cells):
+            return None
+        for j, other in enumerate(self.tubes):
+            if other is not None and j != i and self._obs.status_codes[j] == DRIVING and not self._spaced(i, tube, j, other):
+                return None
+        return cells, held
 
     def _cells(self, i: int, tube: Tube) -> tuple[tuple[np.ndarray, np.ndarray], list]:
         """(step, tile) cells of a tube: from the fast edge's entry to the slow edge's exit of each stretch,
@@ -650,6 +796,8 @@ class Supervisor:
                 continue
             s_out, tiles, first, last = held
             pos = obs.route_pos[i] if obs.status_codes[i] == DRIVING else math.inf
+            if pos <= self.release_at[i]:  # not past its next stretch yet
+                continue
             done = int(np.searchsorted(s_out, pos, side="left"))
             for k in range(self.released[i], done):
                 if last[k] > step:
@@ -658,6 +806,8 @@ class Supervisor:
             self.released[i] = done
             if done == len(s_out):
                 self.held[i] = None
+            else:
+                self.release_at[i] = float(s_out[done])
 
     # ---- the invariant, for tests ------------------------------------------------------------------------
     def _assert_invariant(self, obs: Observation, driving: list[int], step: int) -> None:

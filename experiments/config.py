@@ -171,6 +171,9 @@ class ExperimentConfig:
         if self.model.n_slots != self.scenario.n_vehicles:
             raise ConfigError(f"model.n_slots ({self.model.n_slots}) must equal scenario.n_vehicles "
                               f"({self.scenario.n_vehicles})")
+        if self.selection.scenarios and self.selection.first_iteration > self.train.iterations:
+            raise ConfigError(f"selection.first_iteration ({self.selection.first_iteration}) exceeds "
+                              f"train.iterations ({self.train.iterations})")
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")

@@ -23,7 +23,8 @@ saved with the run's model, so `--model RUN` rolls out with it. `[1.0]` (the def
 
 Each result is recorded in `<run>/selection.json` as soon as it is measured, so an interrupted
 selection goes on where it stopped, and a run continued with more iterations measures only the new
-ones (and the finalists not measured yet).
+ones (and the finalists not measured yet). `selection.first_iteration` leaves a run's first
+models out of the choice.
 """
 from __future__ import annotations
 
@@ -63,6 +64,9 @@ class SelectionConfig:
     target_return_scales: tuple[float, ...] = (1.0,)
     """Initial returns-to-go each model drives with, as multiples of its default (the mean return of
     its training episodes); the chosen one is saved with the run's model."""
+    first_iteration: int = 1
+    """The earliest iteration whose model is a candidate: the first models of a run are undertrained
+    and collide far more often, so driving them only costs time."""
 
     def __post_init__(self) -> None:
         if self.scenarios < 0 or self.seed < 0:
@@ -72,6 +76,8 @@ class SelectionConfig:
         if self.finalists < 0 or self.finalist_scenarios < 1:
             raise ConfigError(f"selection.finalists must be >= 0 and selection.finalist_scenarios >= 1, got "
                               f"{self.finalists}, {self.finalist_scenarios}")
+        if self.first_iteration < 1:
+            raise ConfigError(f"selection.first_iteration must be >= 1, got {self.first_iteration}")
         if self.finalists and not self.scenarios:
             raise ConfigError("selection.finalists needs selection.scenarios > 0 (the first round)")
         scales = self.target_return_scales
@@ -168,8 +174,11 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
 def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, env: EnvConfig,
             scenario: ScenarioConfig, run: Drive, say, tell) -> dict:
     """Drive every (iteration, scale) pair not in `rows` yet, then the finalists; returns the best row."""
-    scales = cfg.target_return_scales
-    for it in range(1, iterations + 1):
+    scales, candidates = cfg.target_return_scales, range(cfg.first_iteration, iterations + 1)
+    if not candidates:
+        raise ConfigError(f"selection.first_iteration is {cfg.first_iteration} but the run has {iterations} "
+                          f"iterations")
+    for it in candidates:
         folder = out / "iterations" / f"{it:02d}"
         if all((it, x) in rows for x in scales):
             continue
@@ -186,7 +195,7 @@ def _rounds(out: Path, iterations: int, rows: dict, save, cfg: SelectionConfig, 
                  f"{row['collision_rate']:.3f}, mean length {row['mean_length_s']:.2f} s on "
                  f"{cfg.scenarios} validation scenarios")
             save()
-    measured = [rows[it, x] for it in range(1, iterations + 1) for x in scales]
+    measured = [rows[it, x] for it in candidates for x in scales]
     if cfg.finalists:
         return _final_round(out, measured, save, cfg, env, scenario, run, say)
     return best_iteration(measured)

@@ -12,7 +12,7 @@ from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
-from sumo_bridge.types import DRIVING, Observation
+from sumo_bridge.types import DRIVING, LEFT, Observation
 
 pytestmark = pytest.mark.sumo
 
@@ -114,6 +114,52 @@ def test_the_correction_is_the_least_one_at_the_noise_bound(world):
         return s + v1 * DT + far <= line + 1e-9
 
     assert stops(accel) and not stops(accel + 1e-3)
+
+
+def drive(sup, ctx, pos, speed, steps, proposal=1.5):
+    """Play the filter's own dynamics (v' = v + a dt, s' = s + v' dt) for `steps` steps, every vehicle
+    proposing `proposal`; returns the positions and speeds after each step (steps x vehicles)."""
+    pos, speed, seen = list(pos), list(speed), []
+    for k in range(steps):
+        status = [DRIVING if s < r.length_m else LEFT for s, r in zip(pos, ctx.routes)]
+        accel = sup.correct(observe(k * DT, pos, speed, status), np.full(len(pos), proposal))
+        speed = [min(max(v + a * DT, 0.0), ctx.v_max_mps) for v, a in zip(speed, accel)]
+        pos = [s + v * DT for s, v in zip(pos, speed)]
+        seen.append((list(pos), list(speed)))
+    return np.array([p for p, _ in seen]), np.array([v for _, v in seen])
+
+
+@pytest.mark.parametrize("early", [False, True])
+def test_a_vehicle_refused_the_box_is_offered_a_slow_profile_and_follows_it_exactly(world, early):
+    sup, ctx = world([("N", "S"), ("E", "W")])
+    sup.cfg = replace(sup.cfg, early_offers=early, check_invariant=True)
+    pos, speed = drive(sup, ctx, [52.8, 52.8], [10.0, 10.0], 150)
+    assert all(t is not None for t in sup.tubes) and sup.stats.infeasible == 0
+    offered = [i for i, t in enumerate(sup.tubes) if t.offered]
+    assert len(offered) == 1
+    second = offered[0]
+    tube = sup.tubes[second]
+    k = np.arange(tube.start + 1, min(tube.end, 150))
+    on_route = tube.hi[k - tube.start] < ctx.routes[second].length_m
+    clear = ctx.routes[second].box_exit_m
+    before = on_route & (tube.hi[k - tube.start] <= clear)
+    # up to the box's exit both edges are the profile, and it is driven exactly; beyond, the slow edge lags
+    assert np.array_equal(tube.hi[k[before] - tube.start], tube.lo[k[before] - tube.start])
+    assert np.allclose(pos[k[on_route] - 1, second], tube.hi[k[on_route] - tube.start], atol=1e-6)
+    assert (tube.lo <= tube.hi + 1e-9).all() and (tube.lo[k[on_route] - tube.start] < tube.hi[k[on_route] - tube.start]).any()
+    assert speed[:, second].min() > 1.0  # it slowed to let the other through, without stopping
+    plain, _ = world([("N", "S"), ("E", "W")])
+    plain.cfg = replace(plain.cfg, offers=False, check_invariant=True)
+    plain_pos, _ = drive(plain, ctx, [52.8, 52.8], [10.0, 10.0], 150)
+    assert not any(t.offered for t in plain.tubes)  # refused, it braked and asked again
+    assert (plain_pos[-1] >= [r.length_m for r in ctx.routes]).all()
+
+
+def test_no_profile_is_offered_under_noise(world):
+    sup, ctx = world([("N", "S"), ("E", "W")], noise=0.02)
+    sup.cfg = replace(sup.cfg, early_offers=True)
+    drive(sup, ctx, [52.8, 52.8], [10.0, 10.0], 30)
+    assert not any(t is not None and t.offered for t in sup.tubes)
 
 
 def test_a_free_follower_stays_behind_a_leader_that_brakes(world):

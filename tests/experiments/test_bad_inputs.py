@@ -135,6 +135,12 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
     "no history for bc": (_yaml("bc:\n  history_steps: 0\n"), "bc.history_steps must be >= 1"),
     "arrival faster than the limit": (_yaml("aim:\n  arrival_speed_fractions: [1.5]\n"),
                                       "aim.arrival_speed_fractions must be a non-empty list of values in (0, 1]"),
+    "no filter offers": (_yaml("filter:\n  arrival_speed_fractions: []\n"),
+                         "filter.arrival_speed_fractions must be a non-empty list of values in (0, 1]"),
+    "filter hold speeds of zero": (_yaml("filter:\n  offer_speed_step_mps: 0\n"),
+                                   "filter.offer_speed_step_mps must be > 0"),
+    "selection from before the first": (_yaml("selection:\n  scenarios: 2\n  first_iteration: 0\n"),
+                                        "selection.first_iteration must be >= 1"),
     # malformed files
     "binary yaml": (_binary_yaml, "not a text file"),
     "duplicate section": (_yaml("train:\n  iterations: 1\ntrain:\n  iterations: 2\n"), "duplicate key 'train'"),

@@ -23,7 +23,7 @@ TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
         "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0}}
-TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3}}
+TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3, "first_iteration": 1}}
 
 
 def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:

@@ -234,3 +234,30 @@ def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_mod
     for bad in ((), (0.0,), (1.0, 1.0)):
         with pytest.raises(ConfigError, match="selection.target_return_scales"):
             SelectionConfig(scenarios=4, target_return_scales=bad)
+
+
+def test_iterations_before_first_iteration_are_not_candidates(selected, tmp_path):
+    folder, _, original, _ = selected
+    run = tmp_path / "run"
+    shutil.copytree(original, run)
+    rows = json.loads((run / "selection.json").read_text())["rows"]
+    for first in (3, 2):
+        late = tmp_path / f"from-{first}.yaml"
+        late.write_text(CONFIG + f"  first_iteration: {first}\n")
+        done = intersect("train", "--config", str(late), "--dataset", str(folder / "data"), "--out", str(run),
+                         "--no-progress", "--workers", "1")
+        assert done.returncode == 0 and "selection: iteration" not in done.stdout, done.stderr
+        record = json.loads((run / "selection.json").read_text())
+        assert record["selected"] == best_iteration([r for r in rows if r["iteration"] >= first])["iteration"]
+        kept = load_file(run / "iterations" / f"{record['selected']:02d}" / "model.safetensors")
+        model, _, _ = load_model(run)
+        assert all(torch.equal(kept[k], v) for k, v in model.state_dict().items())
+    with pytest.raises(ConfigError, match="selection.first_iteration"):
+        SelectionConfig(scenarios=4, first_iteration=0)
+    beyond = tmp_path / "beyond.yaml"
+    beyond.write_text(CONFIG + "  first_iteration: 4\n")
+    with pytest.raises(ConfigError, match=r"selection.first_iteration \(4\) exceeds train.iterations \(3\)"):
+        load_experiment(beyond)
+    done = intersect("train", "--config", str(beyond), "--dataset", str(folder / "data"), "--out", str(run),
+                     "--no-progress", "--workers", "1")
+    assert done.returncode != 0 and "selection.first_iteration (4) exceeds" in done.stderr
