@@ -5,10 +5,10 @@ The invariant, checked for the state after every step. Each driving vehicle is e
 - free: braking at the limit b from now on it stops before its entry line (`stop_margin_m` short of
   it) and a spacing behind the least positions its leader on the arm can be at; and, while another
   vehicle is still to enter its arm, it can get far enough ahead for the entrant to stop behind it; or
-- committed: it holds a reservation (tiles x steps, with AIM's static and time buffers) of every
-  position between the two edges of its tube: the fast edge, full acceleration from where it committed
-  (noise at its bound on every step), and the slow edge, `commit_min_accel_mps2` from there until it
-  has cleared the box's tiles, then that speed held after a pause of `exit_slack_s`. Or, offered when
+- committed: it holds a reservation (tiles x steps, with a static buffer, and time buffers under noise)
+  of every position between the two edges of its tube: the fast edge, full acceleration from where it
+  committed (noise at its bound on every step), and the slow edge, `commit_min_accel_mps2` from there
+  until it has cleared the box's tiles, then that speed held after a pause of `exit_slack_s`. Or, offered when
   that tube was refused (no noise), both edges are one of AIM's slow profiles from where it committed
   (the slow edge with the same pause once the box is cleared).
   It is inside its tube, and the tubes of vehicles on a shared lane keep their spacing.
@@ -70,11 +70,11 @@ _OFFER_CHUNK = 32
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """The safety filter's margins; tile and buffer defaults are AIM's (AIM4's)."""
+    """The safety filter's margins; tiles and time buffers as AIM's (AIM4's), the static buffer smaller."""
 
     commit_slack_s: float = 0.0
     """How far behind its least-progress crossing a committed vehicle may fall [s]."""
-    exit_slack_s: float = 1.0
+    exit_slack_s: float = 0.5
     """Once a committed vehicle has cleared the box's tiles it may fall this far behind its slow edge [s]:
     freedom on the exit lane that costs no reserved tile time, only spacing to those that follow it."""
     commit_min_accel_mps2: float = 1.5
@@ -86,9 +86,14 @@ class FilterConfig:
     follow_gap_m: float = 1.0
     """Least bumper-to-bumper gap to the vehicle ahead on a shared lane [m]."""
     tile_m: float = 1.0
-    static_buffer_m: float = 0.25
+    static_buffer_m: float = 0.1
+    """Widens the footprint whose tiles a route covers [m]. The coverage already widens each stretch by a
+    sample, so this only absorbs the footprint model's error against the simulator's shapes."""
     time_buffer_inner_s: float = 0.1
     time_buffer_edge_s: float = 0.25
+    """AIM's (AIM4's) time buffers of inner and edge tiles [s], applied under velocity noise only: there
+    they absorb draws beyond the `noise_sigmas` the tube's edges keep. Without noise a committed vehicle
+    is inside its tube by construction, so a buffer would add no safety, only reserved time."""
     sample_m: float = 0.05
     commit_retry_s: float = 0.2
     """A free vehicle refused a reservation asks again after this long [s]."""
@@ -276,7 +281,8 @@ class Supervisor:
                                           ctx.vehicle_length_m, ctx.vehicle_width_m, c.static_buffer_m, c.sample_m)
         self.cover = [coverage[(r.origin, r.destination)] for r in ctx.routes]
         edge = grid.is_edge()
-        self.buffer_steps = np.where(edge, self.cfg.time_buffer_edge_s, self.cfg.time_buffer_inner_s) / ctx.dt_s
+        noisy = ctx.speed_noise > 0
+        self.buffer_steps = np.where(edge, c.time_buffer_edge_s, c.time_buffer_inner_s) / ctx.dt_s * noisy
         self.table = ReservationTable(grid.n_tiles)
         n = len(ctx.routes)
         self.tubes: list[Tube | None] = [None] * n

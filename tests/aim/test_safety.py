@@ -162,6 +162,20 @@ def test_no_profile_is_offered_under_noise(world):
     assert not any(t is not None and t.offered for t in sup.tubes)
 
 
+def test_time_buffers_widen_a_tube_under_noise_only(world):
+    exact, ctx = world([("N", "S")])
+    noisy, _ = world([("N", "S")], noise=0.02)
+    obs = observe(0.0, [52.8], [10.0])
+    exact._step, exact._obs = 0, obs
+    tube = exact._accelerating_tube(0)
+    cells_exact, _ = exact._cells(0, tube)
+    cells_noisy, _ = noisy._cells(0, tube)
+    # the same tube: without noise its cells run from entering a tile to leaving it, under noise they
+    # are widened by AIM's time buffers on both sides
+    assert len(cells_noisy[0]) > len(cells_exact[0])
+    assert set(zip(*cells_exact)) <= set(zip(*cells_noisy))
+
+
 def test_a_free_follower_stays_behind_a_leader_that_brakes(world):
     sup, ctx = world([("N", "S"), ("N", "E")])
     blocked(sup)
