@@ -91,8 +91,11 @@ def test_ctrl_c_stops_generate_at_once_and_the_rerun_resumes_to_the_same_bytes(t
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     args = ["generate", "--config", str(config), "--episodes", "40", "--workers", "2", "--no-progress"]
     assert intersect(*args, "--out", str(whole)).returncode == 0
+    # as from a terminal: SIGINT at its default even where the suite itself was started in the background
+    # (a shell without job control starts background commands with SIGINT ignored, and children inherit it)
     proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", *args, "--out", str(cut)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _started(cut, proc)
     start = time.perf_counter()
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
