@@ -345,7 +345,7 @@ class Supervisor:
             if arm in last:
                 out[i] = last[arm]
             last[arm] = i
-        self._followed = set(out.values())
+        self._followed = set(out.values()) if self.cfg.early_offers else set()  # only early offers ask
         self._entrants = {}
         for j, st in enumerate(obs.status_codes):
             arm = routes[j].origin
@@ -689,14 +689,11 @@ class Supervisor:
         """For each profile (rows of positions from now, both edges the profile up to the box's exit):
         whether none of its cells (`_cells`) is held, for all rows at once through running counts of the
         held cells of i's tiles."""
-        cover, step, n = self.cover[i], self._step, pos.shape[1]
-        live = cover.s_out_m >= pos[0, 0]
-        tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+        n = pos.shape[1]
+        tiles, s_in, s_out = self._stretches(i, pos[0, 0])
         k_in = np.array([np.searchsorted(row, s_in, side="left") for row in pos]) - 1
         k_out = np.minimum(np.array([np.searchsorted(row, s_out, side="left") for row in pos]), n - 1)
-        pad = self.buffer_steps[tiles]
-        first = step + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
-        last = step + np.ceil(k_out + pad).astype(np.int64)
+        first, last = self._windows(self._step, k_in, k_out, tiles)
         base, top = int(first.min()), int(last.max())
         self.table.ensure(top)
         held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
@@ -758,19 +755,30 @@ class Supervisor:
     def _cells(self, i: int, tube: Tube) -> tuple[tuple[np.ndarray, np.ndarray], list]:
         """(step, tile) cells of a tube: from the fast edge's entry to the slow edge's exit of each stretch,
         widened by its tile's time buffer."""
-        cover = self.cover[i]
-        live = cover.s_out_m >= tube.hi[0]
-        tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+        tiles, s_in, s_out = self._stretches(i, tube.hi[0])
         k_in = np.searchsorted(tube.hi, s_in, side="left") - 1
         k_out = np.minimum(np.searchsorted(tube.lo, s_out, side="left"), len(tube.lo) - 1)
-        pad = self.buffer_steps[tiles]
-        first = tube.start + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
-        last = tube.start + np.ceil(k_out + pad).astype(np.int64)
+        first, last = self._windows(tube.start, k_in, k_out, tiles)
         counts = last - first + 1
         offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
         cells = (np.repeat(first, counts) + offsets, np.repeat(tiles, counts))
         order = np.argsort(s_out, kind="stable")
         return cells, (s_out[order], tiles[order], first[order], last[order])
+
+    def _stretches(self, i: int, from_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tile, entry and exit [m] of each stretch of i's coverage that ends beyond `from_m`."""
+        cover = self.cover[i]
+        live = cover.s_out_m >= from_m
+        return cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
+
+    def _windows(self, start: int, k_in: np.ndarray, k_out: np.ndarray,
+                 tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First and last step held for each stretch: from the step before its entry (`k_in` steps after
+        `start`) to its exit (`k_out`), widened by its tile's time buffer."""
+        pad = self.buffer_steps[tiles]
+        first = start + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
+        last = start + np.ceil(k_out + pad).astype(np.int64)
+        return first, last
 
     def _spaced(self, i: int, mine: Tube, j: int, theirs: Tube) -> bool:
         """Two tubes on a shared lane keep the spacing: on the arm (and the whole route when it is the
