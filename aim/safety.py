@@ -43,13 +43,15 @@ the inner controller itself holds still is not moved by the filter: it waits whe
 
 Noise (executed speed x (1 + u), |u| <= `speed_noise`): the next step is judged at both ends of the
 bound exactly; the fast edge compounds the bound step after step (exact, as the dynamics are
-monotone); the braking futures and the slow edge scale each step's nominal speed by 1 -+ u. Noise that
-stays at its bound step after step is beyond what any controller can answer: at speed v braking
+monotone); the braking futures and the slow edge scale each step's nominal speed by 1 -+ u and keep
+`noise_sigmas` of the spread of independent draws besides. The slow edge's margin stops growing once
+the box is cleared (`_noise_margin`), and the tube runs until the lowered edge has left the route.
+Noise that stays at its bound step after step is beyond what any controller can answer: at speed v braking
 changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u (7.65
 m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden: where
 no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
-pushed out by noise), the filter brakes a free vehicle or accelerates a committed one and counts the
-vehicle-step in `filter_infeasible`. docs: README, "The safety filter".
+pushed out by noise, also behind a tube that has ended), the filter brakes a free vehicle or
+accelerates a committed one and counts the vehicle-step in `filter_infeasible`. docs: README, "The safety filter".
 """
 from __future__ import annotations
 
@@ -64,7 +66,7 @@ from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
 FILTER_SUFFIX = "+filter"
-_OFFER_CHUNK = 32
+_OFFER_CHUNK = 8
 """Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
 
@@ -301,6 +303,9 @@ class Supervisor:
         self.offer_holds, self.offer_arrivals = offer_grid(ctx.v_max_mps, c.offer_speed_step_mps,
                                                            c.arrival_speed_fractions)
         self._flagged: set[int] = set()
+        vmax = ctx.v_max_mps
+        self.far_room_m = vmax * ctx.dt_s + self._stop_far(vmax)
+        """Room beyond which a vehicle can stop even from v_max after the next step [m]."""
 
     # ---- each step ---------------------------------------------------------------------------------
     def correct(self, obs: Observation, proposed: np.ndarray) -> np.ndarray:
@@ -313,21 +318,21 @@ class Supervisor:
         if self.cfg.check_invariant:
             self._assert_invariant(obs, driving, step)
         self._flagged = set()
-        self._step, self._obs, self._futures = step, obs, {}
-        out = np.zeros(len(obs.status_codes))
+        self._step, self._obs, self._futures, self._future_lists = step, obs, {}, {}
         order = sorted(driving, key=lambda i: ctx.routes[i].box_entry_m - obs.route_pos[i])
         leaders = self._leaders(obs, driving)
+        props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
         for i in order:
-            a_p = float(proposed[i]) if i < len(proposed) else 0.0
+            a_p = props[i] if i < len(props) else 0.0
             a_p = self._effective(i, 0.0 if a_p != a_p else min(max(a_p, -lim), lim))
             a = self._committed_accel(i, a_p) if self.tubes[i] is not None else self._free_accel(i, a_p, leaders)
             a = self._effective(i, a)
             out[i] = a
-            self.stats.steps += 1
             if abs(a - a_p) > 1e-9:
-                self.stats.changed += 1
-                self.stats.change_sum_mps2 += abs(a - a_p)
-        return out
+                stats.changed += 1
+                stats.change_sum_mps2 += abs(a - a_p)
+        stats.steps += len(order)
+        return np.array(out)
 
     def _effective(self, i: int, a: float) -> float:
         """The acceleration the commanded speed carries out: v + a dt clipped to [0, v_max], so that a
@@ -415,12 +420,12 @@ class Supervisor:
         -inf if none does."""
         ctx, u = self.ctx, self.ctx.speed_noise
         room = stop_at_m - self._obs.route_pos[i]
+        if room >= self.far_room_m:  # it can stop from v_max
+            return math.inf
         if u > 0:  # the spread is not linear in the speed: bisection on it
             if room < -1e-6:
                 return -math.inf
             lo, hi = 0.0, ctx.v_max_mps
-            if hi * ctx.dt_s + self._stop_far(hi) <= room:
-                return math.inf
             for _ in range(30):
                 mid = (lo + hi) / 2
                 lo, hi = (mid, hi) if mid * ctx.dt_s + self._stop_far(mid) <= room + 1e-9 else (lo, mid)
@@ -457,43 +462,48 @@ class Supervisor:
         return first, s + self._stop_near(v)
 
     def _behind_one(self, i: int, j: int, a: float) -> bool:
-        """`_behind` for one acceleration, in scalars where that settles it."""
+        """After this step at a (fastest noise), braking at the limit keeps i a spacing behind the least
+        future of its leader j while j's rear is still on the arm (beyond that, i stopping before the line
+        cannot reach it). Against a free leader both brake at the limit, so the closest they come is the
+        next step or where they stop."""
         s1, v1 = self._one_step(i, a, self.ctx.speed_noise)
         stop = s1 + self._stop_far(v1)
         first, last = self._least_ends(j)
         if stop <= first - self.spacing_m + 1e-9:
-            return True
+            return True  # behind where j is next step; j never goes back
         if self.tubes[j] is None:
             return s1 <= first - self.spacing_m + 1e-9 and stop <= last - self.spacing_m + 1e-9
-        return bool(self._behind(i, j, np.array([a]))[0])
+        return self._behind_tube(j, s1, v1, stop)
 
     def _behind(self, i: int, j: int, a: np.ndarray) -> np.ndarray:
-        """For each candidate acceleration: braking after this step, i stays a spacing behind the least
-        future of its leader j while j's rear is still on the arm (beyond that, i stopping before the line
-        cannot reach it). Against a free leader both brake at the limit, so the closest they come is the
-        next step or where they stop."""
-        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
-        b, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
-        least = self._least_future(j)
-        v1 = np.clip((obs.speed[i] + a * dt) * (1.0 + u), 0.0, vmax)
-        s1 = obs.route_pos[i] + v1 * dt
-        stops = s1 + np.array([self._stop_far(w) for w in v1])
-        ok = stops <= least[0] - self.spacing_m + 1e-9  # behind where j is next step; j never goes back
-        if ok.all():
-            return ok
-        if self.tubes[j] is None:
-            return (s1 <= least[0] - self.spacing_m + 1e-9) & (stops <= least[-1] - self.spacing_m + 1e-9)
-        rest = ~ok
-        K = max(1, int(math.ceil(float(v1[rest].max()) / (b * dt))))
-        k = np.arange(1, K + 1)
-        mine = s1[rest, None] + dt * np.cumsum(np.maximum(v1[rest, None] - k * b * dt, 0.0) * (1.0 + u), axis=1)
-        mine = np.concatenate([s1[rest, None], mine], axis=1)
-        n = max(mine.shape[1], len(least))
-        mine = np.concatenate([mine, np.repeat(mine[:, -1:], n - mine.shape[1], axis=1)], axis=1)
-        lead = _padded(least, n)
-        on_arm = lead < ctx.routes[j].box_entry_m + ctx.vehicle_length_m
-        ok[rest] = np.all(mine[:, on_arm] <= lead[on_arm] - self.spacing_m + 1e-9, axis=1)
-        return ok
+        """`_behind_one` for each candidate acceleration."""
+        return np.array([self._behind_one(i, j, x) for x in a.tolist()], dtype=bool)
+
+    def _behind_tube(self, j: int, s1: float, v1: float, stop_m: float) -> bool:
+        """Braking at the limit from (s1, v1) stays a spacing behind committed j's least future, step by
+        step while j's rear is on the arm. Both are non-decreasing, so the walk ends at the first step off
+        the arm, once the braking has stopped clear of j, or once j is a spacing beyond `stop_m` (where
+        the braking stops, as `_stop_far`, which the step-by-step sum never exceeds)."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        if j not in self._future_lists:
+            self._future_lists[j] = self._least_future(j).tolist()
+        least = self._future_lists[j]
+        arm_end, gap, scale = ctx.routes[j].box_entry_m + ctx.vehicle_length_m, self.spacing_m, 1.0 + u
+        braking = max(1, int(math.ceil(v1 / (b * dt))))
+        mine, run, n = s1, 0.0, len(least)
+        for t in range(max(braking + 1, n)):
+            lead = least[t] if t < n else least[-1]
+            if not lead < arm_end or stop_m + 1e-6 <= lead - gap:
+                return True
+            if 0 < t <= braking:
+                run += max(v1 - t * b * dt, 0.0) * scale
+                mine = s1 + dt * run
+            if mine > lead - gap + 1e-9:
+                return False
+            if t >= braking:
+                return True
+        return True
 
     def _leader_bound(self, i: int, j: int, a_p: float) -> float:
         """The largest acceleration up to a_p that keeps i behind its leader j (-inf if none does)."""
@@ -541,12 +551,17 @@ class Supervisor:
     def _committed_accel(self, i: int, a_p: float) -> float:
         lim, tube = self.ctx.accel_limit_mps2, self.tubes[i]
         k = self._step + 1 - tube.start
+        if k > len(tube.lo):  # its slow edge has left the route and it has not (noise beyond the sigmas)
+            self._flag(i)
+            return lim
         a_hi = self._fast_bound(i, tube, k) if tube.offered else math.inf  # else: full acceleration
         a_p = max(a_hi, -lim) if a_p > a_hi + 1e-9 else a_p  # an offered profile's fast edge is itself
         quick = self._keeps_tube_quick(i, a_p, tube, k)
+        if quick:
+            return a_p
         lo = tube.lo[k:]
         ok = lambda a: self._keeps_tube(i, np.asarray(a, dtype=float), tube, k, lo)
-        if quick or quick is None and ok([a_p])[0]:
+        if quick is None and ok([a_p])[0]:
             return a_p
         a_min = self._least_keeping(i, tube, k, lo)
         a_min = min(max(a_p, a_min), lim) if a_min <= lim + 1e-5 else a_min
@@ -575,13 +590,14 @@ class Supervisor:
         from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
         ctx, u, obs, hi, lo_list = self.ctx, self.ctx.speed_noise, self._obs, tube.hi_list, tube.lo_list
         dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
-        fast = obs.route_pos[i] + next_speed(obs.speed[i], a, dt, vmax, u) * dt
-        if k < len(hi) and hi[k] < ctx.routes[i].length_m and fast > hi[k] + 1e-6:
+        s, v = obs.route_pos[i], obs.speed[i]
+        if k < len(hi) and hi[k] < ctx.routes[i].length_m and s + next_speed(v, a, dt, vmax, u) * dt > hi[k] + 1e-6:
             return False
         if k >= len(lo_list):
             return True
         lo0 = lo_list[k]
-        s1, v1 = self._one_step(i, a, -u)
+        v1 = next_speed(v, a, dt, vmax, -u)
+        s1 = s + v1 * dt
         if s1 < lo0 - 1e-9:
             return False
         edge_speed = tube.lo_speed_list[min(k, len(tube.lo_speed_list) - 1)]
@@ -654,12 +670,7 @@ class Supervisor:
         a, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
         end = route.length_m + 1e-6
         hi = np.concatenate(([s], go_positions(s, v, a, dt, vmax, u, end, compound=True)))
-        clear = self.cover[i].last_s_m
-        slow, slow_speed = slow_edge(s, v, self.cfg.commit_min_accel_mps2, dt, vmax, u, clear, end,
-                                     int(round(self.cfg.exit_slack_s / dt)))
-        if u > 0:  # the slow edge, `noise_sigmas` of the noise's spread behind (a position never goes back)
-            slow = np.maximum.accumulate(slow - self.cfg.noise_sigmas * np.concatenate(
-                ([0.0], go_spread_m(slow_speed[1:], dt, u))))
+        slow, slow_speed = self._slow_edge(s, v, self.cover[i].last_s_m, end)
         slow = np.concatenate(([s] * self.slack_steps, slow))
         slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
         brake = np.concatenate(([s], brake_positions(s, v, a, dt, 1.0 - u)))
@@ -667,6 +678,37 @@ class Supervisor:
         lo = np.maximum(_padded(slow, n), _padded(brake, n))
         lo_speed = np.maximum(_padded(slow_speed, n), v)
         return Tube(step, hi, lo, lo_speed)
+
+    def _slow_edge(self, s: float, v: float, clear_m: float, end_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """`slow_edge` from (s, v) to `end_m`; under noise lowered by `_noise_margin` (a position never
+        goes back) and built far enough that the lowered edge, too, leaves the route: a tube that ended
+        short of it would let the vehicle drive on unreserved while others take its lane."""
+        ctx, u, c = self.ctx, self.ctx.speed_noise, self.cfg
+        dt, pause, a = ctx.dt_s, int(round(c.exit_slack_s / ctx.dt_s)), c.commit_min_accel_mps2
+        pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m, pause)
+        if u <= 0:
+            return pos, speed
+        margin, cap = self._noise_margin(pos, speed, clear_m)
+        if pos[-1] - margin[-1] < end_m:
+            pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m + cap + 1.0, pause)
+            margin, _ = self._noise_margin(pos, speed, clear_m)
+        low = np.maximum.accumulate(pos - margin)
+        last = int(np.searchsorted(low, end_m, side="left"))
+        return low[:last + 1], speed[:last + 1]
+
+    def _noise_margin(self, pos: np.ndarray, speed: np.ndarray, clear_m: float) -> tuple[np.ndarray, float]:
+        """How far behind the slow edge (positions `pos`, nominal speeds `speed`) noise may leave a vehicle:
+        `noise_sigmas` of the spread of its position, which grows while the edge accelerates through the
+        box. Once the box is cleared the edge holds a speed that a vehicle commanding it keeps up with
+        even at the noise's bound, so the margin stops growing: its value at the box's end plus the
+        distance lost catching up, at the limit, `noise_sigmas` of the spread of the speed there. Also
+        that cap [m]."""
+        ctx, u, c = self.ctx, self.ctx.speed_noise, self.cfg
+        spread = c.noise_sigmas * np.concatenate(([0.0], go_spread_m(speed[1:], ctx.dt_s, u)))
+        k = min(int(np.searchsorted(pos, clear_m, side="left")), len(pos) - 1)
+        lag_mps = c.noise_sigmas * u / math.sqrt(3.0) * math.sqrt(float(np.sum(speed[1:k + 1] ** 2)))
+        cap = float(spread[k]) + lag_mps * lag_mps / (2.0 * ctx.accel_limit_mps2) + lag_mps * ctx.dt_s
+        return np.minimum(spread, cap), cap
 
     def _offer(self, i: int) -> bool:
         """Reserve the first free of i's slow profiles in the order of their arrival at the line, each a
@@ -784,6 +826,8 @@ class Supervisor:
         """Two tubes on a shared lane keep the spacing: on the arm (and the whole route when it is the
         same) j, already committed, is ahead; on a shared exit lane either may lead."""
         ctx, ri, rj = self.ctx, self.ctx.routes[i], self.ctx.routes[j]
+        if ri.origin != rj.origin and ri.destination != rj.destination:
+            return True  # no lane in common
         step = self._step
         n = max(mine.end, theirs.end) - step + 1
         hi_i, lo_i = mine.at(step, n, "hi"), mine.at(step, n, "lo")
@@ -832,7 +876,10 @@ class Supervisor:
             s, v, tube = obs.route_pos[i], obs.speed[i], self.tubes[i]
             if tube is not None:
                 lo, hi = tube.at(step, 1, "lo")[0], tube.at(step, 1, "hi")[0]
-                if not np.isnan(lo) and not lo - 1e-6 <= s <= hi + 1e-6:
+                if np.isnan(lo):
+                    raise InvariantError(f"step {step}: committed vehicle {i} at {s:.3f} m still on its route "
+                                         f"after its tube has left it")
+                if not lo - 1e-6 <= s <= hi + 1e-6:
                     raise InvariantError(f"step {step}: committed vehicle {i} at {s:.3f} m outside its tube "
                                          f"[{lo:.3f}, {hi:.3f}]")
             elif step > self.entry_steps[i] or not ctx.continuous:

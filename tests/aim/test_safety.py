@@ -6,7 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from aim.safety import FilterConfig, Supervisor, brake_spread_m, next_speed, stop_distance_m
+from aim.safety import (FilterConfig, Supervisor, brake_spread_m, go_spread_m, next_speed, slow_edge,
+                        stop_distance_m)
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
@@ -176,6 +177,34 @@ def test_time_buffers_widen_a_tube_under_noise_only(world):
     assert set(zip(*cells_exact)) <= set(zip(*cells_noisy))
 
 
+@pytest.mark.parametrize("speed_mps", [0.0, 3.0, 10.0])
+def test_a_tube_runs_to_the_end_of_the_route_under_noise(world, speed_mps):
+    # lowered by the noise's spread, the slow edge must still leave the route: a tube that ended short
+    # of it would make a slow vehicle on its exit lane look gone to the vehicles committing after it
+    sup, ctx = world([("S", "E")], noise=0.02)
+    sup._step, sup._obs = 0, observe(0.0, [ctx.routes[0].box_entry_m - 1.0], [speed_mps])
+    tube = sup._accelerating_tube(0)
+    assert tube.lo[-1] >= ctx.routes[0].length_m
+    assert np.all(np.diff(tube.lo) >= 0) and np.all(tube.lo <= tube.hi + 1e-9)
+
+
+@pytest.mark.parametrize("speed_mps", [0.0, 10.0])
+def test_under_noise_the_slow_edge_stops_falling_behind_once_the_box_is_cleared(world, speed_mps):
+    # beyond the box the edge holds a speed a vehicle keeps up with at the noise's bound: the margin
+    # for noise stays near what it was at the box's end instead of growing with the open-loop spread
+    sup, ctx = world([("S", "E")], noise=0.02)
+    route, s = ctx.routes[0], ctx.routes[0].box_entry_m - 1.0
+    sup._step, sup._obs = 0, observe(0.0, [s], [speed_mps])
+    lo = sup._accelerating_tube(0).lo
+    clear = sup.cover[0].last_s_m
+    nominal, speeds = slow_edge(s, speed_mps, sup.cfg.commit_min_accel_mps2, DT, ctx.v_max_mps, 0.02, clear,
+                                route.length_m + 50.0, int(round(sup.cfg.exit_slack_s / DT)))
+    lag = nominal[:len(lo)] - lo
+    at_clear = lag[int(np.searchsorted(nominal, clear))]
+    open_loop = sup.cfg.noise_sigmas * go_spread_m(speeds[1:len(lo)], DT, 0.02)[-1]
+    assert 0 < at_clear <= lag[-1] < 2 * at_clear < open_loop / 3
+
+
 def test_a_free_follower_stays_behind_a_leader_that_brakes(world):
     sup, ctx = world([("N", "S"), ("N", "E")])
     blocked(sup)
@@ -240,11 +269,20 @@ def test_brake_then_accelerate_behind_the_filter_with_more_vehicles_and_noise(mo
     from aim.safety import SafetyFilter
 
     real = sim.make_controller
-    monkeypatch.setattr(sim, "make_controller", lambda name, model=None, cfg=FilterConfig():
-                        SafetyFilter(BrakeThenAccelerate(), cfg) if name == "uncoordinated+filter" else real(name, model, cfg))
+    made = []
+
+    def make(name, model=None, cfg=FilterConfig(), sections=None):
+        if name != "uncoordinated+filter":
+            return real(name, model, cfg, sections)
+        made.append(SafetyFilter(BrakeThenAccelerate(), cfg))
+        return made[-1]
+
+    monkeypatch.setattr(sim, "make_controller", make)
+    monkeypatch.setattr(sim, "_CONTROLLERS", {})  # controllers another test made in this process
     for vehicles, noise in ((8, 0.0), (12, 0.0), (5, 0.02)):
         ep = run_filtered("uncoordinated+filter", 8, vehicles=vehicles, noise=noise)
         assert not ep["collision"].any() and not ep["stuck"].any(), (vehicles, noise)
+    assert made, "the adversary was not the controller that ran"
 
 
 def test_continuous_flow_behind_the_filter_serves_everyone_without_a_collision():
