@@ -46,12 +46,13 @@ bound exactly; the fast edge compounds the bound step after step (exact, as the 
 monotone); the braking futures and the slow edge scale each step's nominal speed by 1 -+ u and keep
 `noise_sigmas` of the spread of independent draws besides. The slow edge's margin stops growing once
 the box is cleared (`_noise_margin`), and the tube runs until the lowered edge has left the route.
-Noise that stays at its bound step after step is beyond what any controller can answer: at speed v braking
-changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u (7.65
-m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden: where
-no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
+Noise that stays at its bound step after step is beyond what any controller can answer: at speed v
+braking changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u
+(7.65 m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden:
+where no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
 pushed out by noise, also behind a tube that has ended), the filter brakes a free vehicle or
-accelerates a committed one and counts the vehicle-step in `filter_infeasible`. docs: README, "The safety filter".
+accelerates a committed one and counts the vehicle-step in `filter_infeasible`. docs: README, "The
+safety filter".
 """
 from __future__ import annotations
 
@@ -591,8 +592,9 @@ class Supervisor:
         ctx, u, obs, hi, lo_list = self.ctx, self.ctx.speed_noise, self._obs, tube.hi_list, tube.lo_list
         dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
         s, v = obs.route_pos[i], obs.speed[i]
-        if k < len(hi) and hi[k] < ctx.routes[i].length_m and s + next_speed(v, a, dt, vmax, u) * dt > hi[k] + 1e-6:
-            return False
+        if k < len(hi) and hi[k] < ctx.routes[i].length_m:  # the fast edge, while it is on the route
+            if s + next_speed(v, a, dt, vmax, u) * dt > hi[k] + 1e-6:
+                return False
         if k >= len(lo_list):
             return True
         lo0 = lo_list[k]

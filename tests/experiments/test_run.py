@@ -19,7 +19,7 @@ from tests.cli import intersect
 pytestmark = pytest.mark.sumo
 
 EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
-TINY = {"dataset": {"episodes": 36, "shard_episodes": 12},
+TINY = {"dataset": {"episodes": 36, "shard_episodes": 12}, "model": {"n_layer": 1},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
         "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0}}
@@ -27,7 +27,8 @@ TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios":
 
 
 def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
-    """The experiment file with its budgets (dataset size, training steps, scenarios) cut down."""
+    """The experiment file with its budgets (dataset size, model depth, training steps, scenarios) cut
+    down; the model keeps its width, context and heads."""
     data = yaml.safe_load(source.read_text()) or {}
     for section, values in [*TINY.items(), *extra.items()]:
         data.setdefault(section, {}).update(values)
@@ -49,17 +50,31 @@ def run(config: Path, out: Path, plugins: Path | None = None) -> subprocess.Comp
 def test_every_experiment_file_loads_and_validates(path):
     cfg = load_experiment(path)
     assert cfg.name == path.stem and cfg.evaluate.tables
+    # the end-to-end runs cut the depth: the file's own model is built and run here, one window
+    import torch
+
+    from dt.model import DecisionTransformer
+
+    m, k = DecisionTransformer(cfg.model).eval(), cfg.model.context_k
+    with torch.no_grad():
+        pred = m(torch.zeros(1, k, 1), torch.zeros(1, k, cfg.model.state_dim), torch.zeros(1, k, cfg.model.n_slots),
+                 torch.arange(k)[None])
+    assert pred.shape[:2] == (1, k) and torch.isfinite(pred).all() and pred.abs().max() <= 1.5
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
-def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path):
+def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, request):
     cfg = load_experiment(path)
-    out = tmp_path / "results"
-    done = run(tiny_copy(path, tmp_path), out)
+    if path.name == "quick.yaml":  # the module's run of it, with the plug-in among its baselines
+        _, out, _ = request.getfixturevalue("quick_run")
+        stdout = (out.parent / "stdout.txt").read_text()
+    else:
+        out = tmp_path / "results"
+        stdout = run(tiny_copy(path, tmp_path), out).stdout
     for table in cfg.evaluate.tables:
         frame = pd.read_csv(out / f"table_{table}.csv")
-        assert len(frame) > 0 and f"Table {table}:" in done.stdout
+        assert len(frame) > 0 and f"Table {table}:" in stdout
     summary = (out / "summary.md").read_text()
     assert all(f"## Table {t}:" in summary for t in cfg.evaluate.tables)
     assert (out / "model" / "checkpoint" / "model.safetensors").is_file()
@@ -96,17 +111,18 @@ PLUGIN = "cautious:Cautious"
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    """The quick experiment at a tiny budget, with the docs' plug-in controller among its baselines. Tests
-    that run again work on a copy (`quick`), so none sees what another changed."""
+    """The quick experiment at a tiny budget, with the docs' plug-in controller among its baselines (its
+    printout in `stdout.txt` beside the results). Tests that run again work on a copy (`quick`), so none
+    sees what another changed."""
     from tests.experiments.test_plugins import write_example
 
     folder = tmp_path_factory.mktemp("quick")
     plugins = write_example(folder / "plugins")
     baselines = [*load_experiment("experiments/quick.yaml").evaluate.baselines, PLUGIN, PLUGIN + "+filter"]
     config = tiny_copy(Path("experiments/quick.yaml"), folder, evaluate={
-        "scenarios": 3, "batch": 3, "collision_shares": [0.0, 0.1], "baselines": baselines})
+        "scenarios": 3, "batch": 3, "baselines": baselines})
     out = folder / "results"
-    run(config, out, plugins)
+    (folder / "stdout.txt").write_text(run(config, out, plugins).stdout)
     return config, out, plugins
 
 
