@@ -9,8 +9,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 import yaml
 
+from dt.model import DecisionTransformer
 from experiments import cli
 from experiments.config import load_experiment
 from sumo_bridge.sumo_home import binary, sumo_home
@@ -51,10 +53,6 @@ def test_every_experiment_file_loads_and_validates(path):
     cfg = load_experiment(path)
     assert cfg.name == path.stem and cfg.evaluate.tables
     # the end-to-end runs cut the depth: the file's own model is built and run here, one window
-    import torch
-
-    from dt.model import DecisionTransformer
-
     m, k = DecisionTransformer(cfg.model).eval(), cfg.model.context_k
     with torch.no_grad():
         pred = m(torch.zeros(1, k, 1), torch.zeros(1, k, cfg.model.state_dim), torch.zeros(1, k, cfg.model.n_slots),
