@@ -17,7 +17,9 @@ A free vehicle never enters the box and a committed one only inside a tube no ot
 no two footprints meet while the invariant holds. Why the filter can always keep it:
 
 - braking keeps a free vehicle free: its braking future can only shrink, and its followers' bounds
-  were taken against exactly the least future of it;
+  were taken against exactly the least future of it. With an entrant due behind it, it is instead
+  raised to the least acceleration that still leaves the entrant room, as far as its line and its
+  leader allow (judged up to the entrant's entry without passing the point from which it can stop);
 - accelerating keeps a committed vehicle in its tube: the slow edge never outruns full acceleration;
 - every constraint is monotone in the vehicle's own acceleration, so the accelerations that keep it
   form an interval; the filter keeps the proposal if it lies inside and otherwise moves it to the
@@ -46,16 +48,23 @@ bound exactly; the fast edge compounds the bound step after step (exact, as the 
 monotone); the braking futures and the slow edge scale each step's nominal speed by 1 -+ u and keep
 `noise_sigmas` of the spread of independent draws besides. The slow edge's margin stops growing once
 the box is cleared (`_noise_margin`), and the tube runs until the lowered edge has left the route.
+Two free vehicles braking one behind the other, or a vehicle and the entrant behind it, draw their
+noise independently, so their spacing may instead keep `noise_sigmas` of the spread of the difference
+of their stops (sqrt(s_i^2 + s_j^2) rather than s_i + s_j).
 Noise that stays at its bound step after step is beyond what any controller can answer: at speed v
 braking changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u
 (7.65 m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden:
 where no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
-pushed out by noise, also behind a tube that has ended), the filter brakes a free vehicle or
-accelerates a committed one and counts the vehicle-step in `filter_infeasible`. docs: README, "The
-safety filter".
+pushed out by noise, also behind a tube that has ended), the filter brakes a free vehicle (one that
+cannot leave an entrant room goes as fast as its line and leader allow) or accelerates a committed
+one, and counts the vehicle-step in `filter_infeasible`. The free vehicle ahead of one so counted is
+then held to leave it room to stop, as it would an entrant, where its own line and leader allow.
+docs: README, "The safety filter".
 """
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 from dataclasses import dataclass
 
@@ -318,7 +327,7 @@ class Supervisor:
         self._release(obs, driving, step)
         if self.cfg.check_invariant:
             self._assert_invariant(obs, driving, step)
-        self._flagged = set()
+        self._was_flagged, self._flagged = self._flagged, set()
         self._step, self._obs, self._futures, self._future_lists = step, obs, {}, {}
         order = sorted(driving, key=lambda i: ctx.routes[i].box_entry_m - obs.route_pos[i])
         leaders = self._leaders(obs, driving)
@@ -352,6 +361,7 @@ class Supervisor:
                 out[i] = last[arm]
             last[arm] = i
         self._followed = set(out.values()) if self.cfg.early_offers else set()  # only early offers ask
+        self._followers = {j: i for i, j in out.items()}
         self._entrants = {}
         for j, st in enumerate(obs.status_codes):
             arm = routes[j].origin
@@ -365,7 +375,8 @@ class Supervisor:
         leader, entrant = leaders.get(i), self._entrants.get(i)
         stop_max = self._stop_bound(i, self._line(i))
         lead_ok = leader is None or self._behind_one(i, leader, a_p)
-        low_ok = entrant is None or self._ahead_of_entrant(i, entrant, a_p)
+        room = self._room_behind(i, entrant)
+        low_ok = room is None or room(a_p)
         front_free = leader is None or self.tubes[leader] is not None
         if (self.cfg.early_offers and front_free and i not in self._followed and self._offering()
                 and self._step >= self.next_commit[i] and self._fits(i, self._accelerating_tube(i)) is None):
@@ -383,13 +394,41 @@ class Supervisor:
             self._flag(i)
             return -lim
         a = max(min(a_p, upper), -lim)
-        if entrant is not None and not self._ahead_of_entrant(i, entrant, a):
-            low = _smallest(lambda x: self._ahead_of_entrant(i, entrant, x), -lim, lim)
-            if low is None or low > upper:
-                self._flag(i)  # the vehicles ahead come first
-                return a
-            a = max(a, low)
+        if room is not None and not room(a):
+            top = min(stop_max, lim)  # raised, if need be, as far as the line and the leader allow
+            if leader is not None and top >= -lim:
+                top = self._leader_bound(i, leader, top)
+            low = _smallest(room, a, top) if top >= a else None
+            if low is None:
+                if entrant is not None:
+                    self._flag(i)  # the vehicles ahead come first; it leaves the one behind what room it can
+                return max(a, min(top, lim))
+            a = low
         return a
+
+    def _room_behind(self, i: int, entrant: int | None):
+        """What i must leave the vehicle behind it, as a test of its acceleration: room for the entrant
+        still to come onto its arm, or, for a follower the filter found no safe action for last step (its
+        invariant already broken), room to stop behind i braking from the next step; None if neither."""
+        if entrant is not None:
+            return lambda a: self._ahead_of_entrant(i, entrant, a)
+        f = self._followers.get(i)
+        if f is None or f not in self._was_flagged or self.tubes[f] is not None:
+            return None
+        return lambda a: self._room_for_follower(i, f, a)
+
+    def _room_for_follower(self, i: int, f: int, a: float) -> bool:
+        """After this step at a (slowest noise), f braking at the limit from its next step (fastest noise)
+        stops a spacing behind where i, braking from then on, can stop: `_behind_one`'s test of a free
+        leader, with i's next state as the leader's."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        s1, v1 = self._one_step(i, a, -u)
+        s_f, v_f = self._one_step(f, -ctx.accel_limit_mps2, u)
+        if s_f > s1 - self.spacing_m + 1e-9:
+            return False
+        if s_f + self._stop_far(v_f) <= s1 + self._stop_near(v1) - self.spacing_m + 1e-9:
+            return True
+        return self._pair_clear(s_f, v_f, s1, v1)
 
     def _flag(self, i: int) -> None:
         self.stats.infeasible += 1
@@ -403,12 +442,16 @@ class Supervisor:
         v1 = next_speed(obs.speed[i], a, ctx.dt_s, ctx.v_max_mps, u)
         return obs.route_pos[i] + v1 * ctx.dt_s, v1
 
-    def _stop_far(self, v: float) -> float:
+    def _stop_far(self, v: float, other_sigma_m: float = 0.0) -> float:
         """The longest braking distance from v: speeds at the top of the noise bound, plus
-        `noise_sigmas` of the noise's spread."""
+        `noise_sigmas` of the noise's spread; with `other_sigma_m`, of the spread of its difference from
+        another vehicle's independent stop of that spread (the pair's spacing, `_pair_clear`)."""
         ctx, u = self.ctx, self.ctx.speed_noise
         b, dt = ctx.accel_limit_mps2, ctx.dt_s
-        return stop_distance_m(v, b, dt, 1.0 + u) + self.cfg.noise_sigmas * brake_spread_m(v, b, dt, u)
+        sigma = brake_spread_m(v, b, dt, u)
+        if other_sigma_m > 0:
+            sigma = math.hypot(sigma, other_sigma_m)
+        return stop_distance_m(v, b, dt, 1.0 + u) + self.cfg.noise_sigmas * sigma
 
     def _stop_near(self, v: float) -> float:
         """The shortest braking distance from v, the same way."""
@@ -416,12 +459,15 @@ class Supervisor:
         b, dt = ctx.accel_limit_mps2, ctx.dt_s
         return max(0.0, stop_distance_m(v, b, dt, 1.0 - u) - self.cfg.noise_sigmas * brake_spread_m(v, b, dt, u))
 
-    def _stop_bound(self, i: int, stop_at_m: float) -> float:
-        """The largest acceleration after which i, braking, stops by `stop_at_m` (fastest noise);
-        -inf if none does."""
+    def _stop_bound(self, i: int, stop_at_m: float, other_sigma_m: float = 0.0) -> float:
+        """The largest acceleration after which i, braking, stops by `stop_at_m` (fastest noise, the
+        spread as `_stop_far`'s); -inf if none does."""
         ctx, u = self.ctx, self.ctx.speed_noise
         room = stop_at_m - self._obs.route_pos[i]
-        if room >= self.far_room_m:  # it can stop from v_max
+        far_room = self.far_room_m
+        if other_sigma_m > 0:
+            far_room = ctx.v_max_mps * ctx.dt_s + self._stop_far(ctx.v_max_mps, other_sigma_m)
+        if room >= far_room:  # it can stop from v_max
             return math.inf
         if u > 0:  # the spread is not linear in the speed: bisection on it
             if room < -1e-6:
@@ -429,7 +475,8 @@ class Supervisor:
             lo, hi = 0.0, ctx.v_max_mps
             for _ in range(30):
                 mid = (lo + hi) / 2
-                lo, hi = (mid, hi) if mid * ctx.dt_s + self._stop_far(mid) <= room + 1e-9 else (lo, mid)
+                fits = mid * ctx.dt_s + self._stop_far(mid, other_sigma_m) <= room + 1e-9
+                lo, hi = (mid, hi) if fits else (lo, mid)
             v1 = lo
         else:
             v1 = _max_speed_stopping_within(room, ctx.accel_limit_mps2, ctx.dt_s, 1.0)
@@ -473,8 +520,23 @@ class Supervisor:
         if stop <= first - self.spacing_m + 1e-9:
             return True  # behind where j is next step; j never goes back
         if self.tubes[j] is None:
-            return s1 <= first - self.spacing_m + 1e-9 and stop <= last - self.spacing_m + 1e-9
+            if s1 > first - self.spacing_m + 1e-9:
+                return False
+            if stop <= last - self.spacing_m + 1e-9:
+                return True
+            return self._pair_clear(s1, v1, self._obs.route_pos[j], self._obs.speed[j])
         return self._behind_tube(j, s1, v1, stop)
+
+    def _pair_clear(self, s_back: float, v_back: float, s_front: float, v_front: float) -> bool:
+        """Under noise, braking at the limit from (s_back, v_back) stops a spacing behind braking from
+        (s_front, v_front), with `noise_sigmas` of the spread of the difference of the two stops
+        (independent draws) rather than of each: the weaker of the two ways a spacing is accepted."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        if u <= 0:
+            return False
+        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        front = s_front + stop_distance_m(v_front, b, dt, 1.0 - u) - self.spacing_m
+        return s_back + self._stop_far(v_back, brake_spread_m(v_front, b, dt, u)) <= front + 1e-9
 
     def _behind(self, i: int, j: int, a: np.ndarray) -> np.ndarray:
         """`_behind_one` for each candidate acceleration."""
@@ -514,7 +576,13 @@ class Supervisor:
             next_max = (first - self.spacing_m - self._obs.route_pos[i]) / self.ctx.dt_s
             u = self.ctx.speed_noise
             by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self.ctx.dt_s
-            return min(by_next, self._stop_bound(i, last - self.spacing_m), a_p)
+            by_stop = self._stop_bound(i, last - self.spacing_m)
+            if u > 0:  # or by the pair's spread (`_pair_clear`)
+                b, dt = self.ctx.accel_limit_mps2, self.ctx.dt_s
+                s_j, v_j = self._obs.route_pos[j], self._obs.speed[j]
+                pair_last = s_j + stop_distance_m(v_j, b, dt, 1.0 - u) - self.spacing_m
+                by_stop = max(by_stop, self._stop_bound(i, pair_last, brake_spread_m(v_j, b, dt, u)))
+            return min(by_next, by_stop, a_p)
         grid = np.linspace(-lim, a_p, 33)
         good = self._behind(i, j, grid)
         if not good[0]:
@@ -530,23 +598,42 @@ class Supervisor:
         """After this step i can still be where entrant e, entering at its speed, can stop behind it
         however hard i brakes from then on: at e's entry (known in single interactions; continuous flow
         lets it in once i has passed the entry gate) i's least stop is a spacing beyond e's longest
-        stop, and i is a spacing beyond the entry. Until then i may get there at full acceleration. Both
-        brake at the limit, so the closest they come is where e enters or where they stop."""
+        stop, and i is a spacing beyond the entry. Until then i may get there at full acceleration, held
+        back where it could no longer stop before its line (`_go_keeping_line`). Both brake at the limit,
+        so the closest they come is where e enters or where they stop."""
         ctx, u = self.ctx, self.ctx.speed_noise
-        b, dt = ctx.accel_limit_mps2, ctx.dt_s
         s1, v1 = self._one_step(i, a, -u)
         v_e = ctx.scenario.vehicles[e].entry_speed_mps
         need_stop = ctx.entry_pos_m + self._stop_far(v_e) + self.spacing_m
         if s1 + self._stop_near(v1) >= need_stop and s1 >= ctx.entry_pos_m + self.spacing_m:
             return True  # going on only moves both further
         if ctx.continuous:
-            later = _go_until(s1, v1, b, dt, ctx.v_max_mps, -u, lambda p, k: p >= ctx.entry_gate_m)
+            later = self._go_keeping_line(i, s1, v1, lambda p, k: p >= ctx.entry_gate_m)
         else:
-            later = _go_until(s1, v1, b, dt, ctx.v_max_mps, -u,
-                              lambda p, k: k >= self.entry_steps[e] - self._step - 1)
+            later = self._go_keeping_line(i, s1, v1, lambda p, k: k >= self.entry_steps[e] - self._step - 1)
         s_e, v_at_e = later
-        return (s_e + self._stop_near(v_at_e) >= need_stop - 1e-9
-                and s_e >= ctx.entry_pos_m + self.spacing_m - 1e-9)
+        if s_e < ctx.entry_pos_m + self.spacing_m - 1e-9:
+            return False
+        if s_e + self._stop_near(v_at_e) >= need_stop - 1e-9:
+            return True
+        return self._pair_clear(ctx.entry_pos_m, v_e, s_e, v_at_e)  # e braking from its entry
+
+    def _go_keeping_line(self, i: int, s: float, v: float, done) -> tuple[float, float]:
+        """Position and speed of i accelerating at the limit, but never faster than it can stop from
+        before its line (fastest noise), until done(position, steps); progress at the slowest noise.
+        Against a line judged from the slower position the speed is, if anything, too high, and that
+        only lowers the least stop it is judged by."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        rooms, speeds = _room_table(ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps, u, self.cfg.noise_sigmas)
+        line, bd, nominal, k = self._line(i), ctx.accel_limit_mps2 * ctx.dt_s, v / (1.0 - u), 0
+        while not done(s, k) and k < 100_000:
+            k += 1
+            at = bisect.bisect_right(rooms, line - s) - 1
+            cap = speeds[at] / (1.0 + u) if at >= 0 else 0.0
+            nominal = max(min(nominal + bd, ctx.v_max_mps, cap), nominal - bd, 0.0)
+            v = min(nominal * (1.0 - u), ctx.v_max_mps)
+            s += v * ctx.dt_s
+        return s, v
 
     # ---- a committed vehicle ---------------------------------------------------------------------------
     def _committed_accel(self, i: int, a_p: float) -> float:
@@ -914,15 +1001,13 @@ def _max_speed_stopping_within(room_m: float, b: float, dt: float, scale: float)
     return best
 
 
-def _go_until(s: float, v: float, a: float, dt: float, v_max: float, u: float, done) -> tuple[float, float]:
-    """Position and speed accelerating at a (executed speeds times 1 + u) until done(position, steps)."""
-    k, w0 = 0, v
-    while not done(s, k) and k < 100_000:
-        k += 1
-        w = min(min(w0 + k * a * dt, v_max) * (1.0 + u), v_max)
-        s += w * dt
-        v = w
-    return s, v
+@functools.lru_cache(maxsize=32)
+def _room_table(b: float, dt: float, v_max: float, u: float, sigmas: float) -> tuple[list[float], list[float]]:
+    """Speeds on a 1 cm/s grid and the room each needs to stop in after one more step at it, braking at
+    b with the fastest noise and `sigmas` of its spread (non-decreasing in the speed)."""
+    speeds = [k * 0.01 for k in range(int(v_max / 0.01) + 1)]
+    rooms = [w * dt + stop_distance_m(w, b, dt, 1.0 + u) + sigmas * brake_spread_m(w, b, dt, u) for w in speeds]
+    return rooms, speeds
 
 
 def _padded(arr: np.ndarray, n: int) -> np.ndarray:

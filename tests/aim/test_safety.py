@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import math
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,7 @@ from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
-from sumo_bridge.types import DRIVING, LEFT, Observation
+from sumo_bridge.types import DRIVING, LEFT, WAITING, Observation
 
 pytestmark = pytest.mark.sumo
 
@@ -25,8 +27,9 @@ def world(make_env):
     """A supervisor on the 4-way net for a hand-made scenario: (routes by origin, destination) -> context."""
     env = make_env("four_way")
 
-    def make(pairs, noise=0.0):
-        vehicles = tuple(VehicleSpec(0.0, o, d, 10.0) for o, d in pairs)
+    def make(pairs, noise=0.0, entry_times_s=None):
+        times = entry_times_s or (0.0,) * len(pairs)
+        vehicles = tuple(VehicleSpec(t, o, d, 10.0) for t, (o, d) in zip(times, pairs))
         env.scenario = Scenario("four_way", vehicles)
         env.vehicle_routes = tuple(env.routes[f"{o}_to_{d}"] for o, d in pairs)
         ctx = replace(env.context, speed_noise=noise)
@@ -215,6 +218,88 @@ def test_a_free_follower_stays_behind_a_leader_that_brakes(world):
     leader_stop = 57.0 + stop_distance_m(10.0, B, DT, 1.0)
     assert 50.0 + v1 * DT + stop_distance_m(v1, B, DT, 1.0) <= leader_stop - sup.spacing_m + 1e-6
     assert accel[1] < 1.5
+
+
+def test_a_vehicle_braking_ahead_of_an_entrant_is_raised_just_enough_to_leave_it_room(world):
+    # vehicle 0 15 m past the entry at 6 m/s, braking; vehicle 1 enters its arm behind it at 10 m/s in 1 s
+    sup, ctx = world([("N", "S"), ("N", "E")], entry_times_s=(0.0, 1.0))
+    blocked(sup)
+    obs = observe(0.0, [ctx.entry_pos_m + 15.0, 0.0], [6.0, 0.0], (DRIVING, WAITING))
+    accel = sup.correct(obs, np.array([-1.5, 0.0]))[0]
+    room = lambda a: sup._ahead_of_entrant(0, 1, a)
+    assert not room(-1.5) and accel > -1.5
+    assert room(accel) and not room(accel - 1e-3) and sup.stats.infeasible == 0
+
+
+@pytest.mark.parametrize("follower_m, restorable", [(27.5, True), (30.0, False)])
+def test_a_vehicle_whose_follower_was_left_without_a_safe_action_leaves_it_what_room_it_can(world, follower_m,
+                                                                                             restorable):
+    # the follower, too close behind at 10 m/s, cannot stop behind its leader's braking future: it is
+    # flagged; next step the leader, proposing to brake, is raised just enough to give it room, or,
+    # where nothing does, as far as its own line allows; the leader itself is never flagged for it
+    sup, ctx = world([("N", "S"), ("N", "E")])
+    blocked(sup)
+    obs = observe(0.0, [45.0, follower_m], [8.0, 10.0])
+    sup.correct(obs, np.array([-1.5, 1.5]))
+    assert sup._flagged == {1}
+    accel = sup.correct(observe(0.1, [45.0, follower_m], [8.0, 10.0]), np.array([-1.5, -1.5]))[0]
+    room = lambda a: sup._room_for_follower(0, 1, a)
+    assert 0 not in sup._flagged and accel > -1.5
+    if restorable:
+        assert room(accel) and not room(accel - 1e-3)
+    else:
+        assert not room(1.5) and accel == pytest.approx(min(1.5, sup._stop_bound(0, sup._line(0))))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.02])
+def test_the_room_a_vehicle_can_make_for_an_entrant_is_judged_short_of_its_line(world, noise):
+    # 60 m before its line at 12 m/s, 3 s before the entrant comes: full acceleration would carry it
+    # where it can no longer stop before the line, so the room it is judged to make stops short of that
+    sup, ctx = world([("N", "S"), ("N", "E")], noise=noise, entry_times_s=(0.0, 3.0))
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    s, v = line - 60.0, 12.0
+    sup._step, sup._obs = 0, observe(0.0, [s, 0.0], [v, 0.0], (DRIVING, WAITING))
+    end_s, end_v = sup._go_keeping_line(0, s, v, lambda p, k: k >= 30)
+    full_v = min(v + 30 * B * DT, ctx.v_max_mps)
+    full_s = s + DT * sum(min(v + k * B * DT, ctx.v_max_mps) for k in range(1, 31)) * (1 - noise)
+    assert full_s + sup._stop_far(full_v) > line + 10.0
+    assert end_s + sup._stop_far(end_v) <= line + 1e-6 and end_s > s + 30 * DT * 6.0
+
+
+def braking_stops(s, v, u, rng, n):
+    """Where n independent runs of braking at the limit from (s, v) stop, executed speeds times 1 + U(-u, u)."""
+    s, v = np.full(n, s), np.full(n, v)
+    while np.any(v > 0):
+        v = np.maximum(v - B * DT, 0.0) * (1 + rng.uniform(-u, u, n))
+        s += v * DT
+    return s
+
+
+@pytest.mark.parametrize("sigmas", [1.0, 4.0])
+def test_the_spacing_of_two_braking_vehicles_keeps_sigmas_of_their_difference(world, sigmas):
+    # a follower placed where the pair's rule just accepts it, both braking under noise at 2 %: at 4 sigmas
+    # (the default) the sampled stops keep the spacing in all but a few of 20,000 runs, at 1 sigma they do not
+    u = 0.02
+    _, ctx = world([("N", "S"), ("N", "E")], noise=u)
+    sup = Supervisor(FilterConfig(noise_sigmas=sigmas))
+    sup.reset(ctx)
+    s_j, v = 60.0, 10.0
+    lo, hi = 0.0, s_j
+    for _ in range(50):  # the largest follower position the pair's rule accepts
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if sup._pair_clear(mid, v, s_j, v) else (lo, mid)
+    per_vehicle = lo + sup._stop_far(v) <= s_j + sup._stop_near(v) - sup.spacing_m
+    rng = np.random.default_rng(7)
+    n = 20_000
+    gap = braking_stops(s_j, v, u, rng, n) - braking_stops(lo, v, u, rng, n)
+    short = float(np.mean(gap < sup.spacing_m))
+    assert not per_vehicle  # the rule of each vehicle's own spread would have refused it
+    if sigmas == 4.0:
+        assert short <= 1e-3
+    else:
+        assert short > 0.05
+    assert math.isclose(np.std(gap), math.hypot(brake_spread_m(v, B, DT, u), brake_spread_m(v, B, DT, u)),
+                        rel_tol=0.1)
 
 
 def test_filtering_a_controller_sumo_drives_is_refused():
