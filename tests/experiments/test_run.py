@@ -63,13 +63,13 @@ def test_every_experiment_file_loads_and_validates(path):
 @pytest.mark.slow
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
 def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, request):
-    cfg = load_experiment(path)
     if path.name == "quick.yaml":  # the module's run of it, with the plug-in among its baselines
-        _, out, _ = request.getfixturevalue("quick_run")
+        config, out, _ = request.getfixturevalue("quick_run")
         stdout = (out.parent / "stdout.txt").read_text()
-    else:
-        out = tmp_path / "results"
-        stdout = run(tiny_copy(path, tmp_path), out).stdout
+    else:  # one collision share: the quick run has a DT per share of Table I
+        config, out = tiny_copy(path, tmp_path, evaluate={"collision_shares": [0.1]}), tmp_path / "results"
+        stdout = run(config, out).stdout
+    cfg = load_experiment(path if path.name == "quick.yaml" else config)
     for table in cfg.evaluate.tables:
         frame = pd.read_csv(out / f"table_{table}.csv")
         assert len(frame) > 0 and f"Table {table}:" in stdout
@@ -158,19 +158,21 @@ def test_a_rerun_reuses_every_stage_and_gives_the_same_tables(quick, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_changed_evaluation_reruns_the_evaluations_only(quick, tmp_path):
+def test_a_changed_evaluation_reruns_those_evaluations_only(quick, tmp_path):
     config, out, plugins = quick
     data = yaml.safe_load(config.read_text())
-    data["evaluate"]["scenarios"] = 4
+    data["evaluate"]["continuous_s"] = 20.0  # the continuous-flow runs of Table IV, nothing else
     changed = tmp_path / "quick.yaml"
     changed.write_text(yaml.safe_dump(data))
     model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
+    test_aim = (out / "episodes" / "test-aim.csv").read_bytes()
     run(changed, out, plugins)
     summary = (out / "summary.md").read_text()
-    assert "episodes/test-aim: 4 episodes" in summary
+    assert "episodes/continuous-aim: 1 episodes" in summary and "episodes/test-aim:" not in summary
     assert "- dataset:" not in summary and "model: trained on" not in summary
     assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
-    assert len(pd.read_csv(out / "episodes" / "test-aim.csv")) == 4
+    assert (out / "episodes" / "test-aim.csv").read_bytes() == test_aim
+    assert "continuous, 20 s" in (out / "table_IV.csv").read_text()
 
 
 @pytest.mark.slow
@@ -245,7 +247,7 @@ def test_an_interrupted_run_resumes_without_redoing_finished_stages(tmp_path):
 
     config = tiny_copy(Path("experiments/quick.yaml"), tmp_path,
                        train={"iterations": 3, "steps_per_iteration": 40},
-                       evaluate={"scenarios": 3, "batch": 3, "collision_shares": [0.1]})
+                       evaluate={"scenarios": 3, "batch": 3, "collision_shares": [0.1], "tables": ["I"]})
     out = tmp_path / "results"
     proc = intersect_in_background("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
     stages = out / "stages.json"
