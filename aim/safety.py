@@ -63,8 +63,6 @@ docs: README, "The safety filter".
 """
 from __future__ import annotations
 
-import bisect
-import functools
 import math
 from dataclasses import dataclass
 
@@ -394,7 +392,7 @@ class Supervisor:
             self._flag(i)
             return -lim
         a = max(min(a_p, upper), -lim)
-        if room is not None and not room(a):
+        if room is not None and not (low_ok if a == a_p else room(a)):
             top = min(stop_max, lim)  # raised, if need be, as far as the line and the leader allow
             if leader is not None and top >= -lim:
                 top = self._leader_bound(i, leader, top)
@@ -469,22 +467,26 @@ class Supervisor:
             far_room = ctx.v_max_mps * ctx.dt_s + self._stop_far(ctx.v_max_mps, other_sigma_m)
         if room >= far_room:  # it can stop from v_max
             return math.inf
-        if u > 0:  # the spread is not linear in the speed: bisection on it
-            if room < -1e-6:
-                return -math.inf
-            lo, hi = 0.0, ctx.v_max_mps
-            for _ in range(30):
-                mid = (lo + hi) / 2
-                fits = mid * ctx.dt_s + self._stop_far(mid, other_sigma_m) <= room + 1e-9
-                lo, hi = (mid, hi) if fits else (lo, mid)
-            v1 = lo
-        else:
-            v1 = _max_speed_stopping_within(room, ctx.accel_limit_mps2, ctx.dt_s, 1.0)
+        v1 = self._max_speed_within(room, other_sigma_m)
         if v1 < 0:
             return -math.inf
         if v1 >= ctx.v_max_mps:
             return math.inf
         return (v1 / (1.0 + u) - self._obs.speed[i]) / ctx.dt_s
+
+    def _max_speed_within(self, room_m: float, other_sigma_m: float = 0.0) -> float:
+        """The largest speed v1 with v1 dt + `_stop_far`(v1) <= room_m (-1 if the room is negative)."""
+        ctx = self.ctx
+        if ctx.speed_noise <= 0:
+            return _max_speed_stopping_within(room_m, ctx.accel_limit_mps2, ctx.dt_s, 1.0)
+        if room_m < -1e-6:  # the spread is not linear in the speed: bisection on it
+            return -1.0
+        lo, hi = 0.0, ctx.v_max_mps
+        for _ in range(30):
+            mid = (lo + hi) / 2
+            fits = mid * ctx.dt_s + self._stop_far(mid, other_sigma_m) <= room_m + 1e-9
+            lo, hi = (mid, hi) if fits else (lo, mid)
+        return lo
 
     def _least_future(self, j: int) -> np.ndarray:
         """The least positions vehicle j can be at in the coming steps, whatever it is commanded."""
@@ -531,12 +533,18 @@ class Supervisor:
         """Under noise, braking at the limit from (s_back, v_back) stops a spacing behind braking from
         (s_front, v_front), with `noise_sigmas` of the spread of the difference of the two stops
         (independent draws) rather than of each: the weaker of the two ways a spacing is accepted."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        if u <= 0:
+        if self.ctx.speed_noise <= 0:
             return False
+        front_m, sigma_m = self._pair_front(s_front, v_front)
+        return s_back + self._stop_far(v_back, sigma_m) <= front_m + 1e-9
+
+    def _pair_front(self, s_front: float, v_front: float) -> tuple[float, float]:
+        """For `_pair_clear`: where the vehicle behind must stop by, before its own spread, and the front
+        vehicle's spread of its stop [m]."""
+        ctx, u = self.ctx, self.ctx.speed_noise
         b, dt = ctx.accel_limit_mps2, ctx.dt_s
-        front = s_front + stop_distance_m(v_front, b, dt, 1.0 - u) - self.spacing_m
-        return s_back + self._stop_far(v_back, brake_spread_m(v_front, b, dt, u)) <= front + 1e-9
+        return (s_front + stop_distance_m(v_front, b, dt, 1.0 - u) - self.spacing_m,
+                brake_spread_m(v_front, b, dt, u))
 
     def _behind(self, i: int, j: int, a: np.ndarray) -> np.ndarray:
         """`_behind_one` for each candidate acceleration."""
@@ -578,10 +586,8 @@ class Supervisor:
             by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self.ctx.dt_s
             by_stop = self._stop_bound(i, last - self.spacing_m)
             if u > 0:  # or by the pair's spread (`_pair_clear`)
-                b, dt = self.ctx.accel_limit_mps2, self.ctx.dt_s
-                s_j, v_j = self._obs.route_pos[j], self._obs.speed[j]
-                pair_last = s_j + stop_distance_m(v_j, b, dt, 1.0 - u) - self.spacing_m
-                by_stop = max(by_stop, self._stop_bound(i, pair_last, brake_spread_m(v_j, b, dt, u)))
+                pair_last, sigma_m = self._pair_front(self._obs.route_pos[j], self._obs.speed[j])
+                by_stop = max(by_stop, self._stop_bound(i, pair_last, sigma_m))
             return min(by_next, by_stop, a_p)
         grid = np.linspace(-lim, a_p, 33)
         good = self._behind(i, j, grid)
@@ -624,15 +630,17 @@ class Supervisor:
         Against a line judged from the slower position the speed is, if anything, too high, and that
         only lowers the least stop it is judged by."""
         ctx, u = self.ctx, self.ctx.speed_noise
-        rooms, speeds = _room_table(ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps, u, self.cfg.noise_sigmas)
-        line, bd, nominal, k = self._line(i), ctx.accel_limit_mps2 * ctx.dt_s, v / (1.0 - u), 0
+        dt, vmax = ctx.dt_s, ctx.v_max_mps
+        line, bd, nominal, k = self._line(i), ctx.accel_limit_mps2 * dt, v / (1.0 - u), 0
         while not done(s, k) and k < 100_000:
             k += 1
-            at = bisect.bisect_right(rooms, line - s) - 1
-            cap = speeds[at] / (1.0 + u) if at >= 0 else 0.0
-            nominal = max(min(nominal + bd, ctx.v_max_mps, cap), nominal - bd, 0.0)
-            v = min(nominal * (1.0 - u), ctx.v_max_mps)
-            s += v * ctx.dt_s
+            want, room = min(nominal + bd, vmax), line - s
+            fast = min(want * (1.0 + u), vmax)
+            if room < self.far_room_m and fast * dt + self._stop_far(fast) > room + 1e-9:  # the line binds
+                want = min(want, max(self._max_speed_within(room), 0.0) / (1.0 + u))
+            nominal = max(want, nominal - bd, 0.0)
+            v = min(nominal * (1.0 - u), vmax)
+            s += v * dt
         return s, v
 
     # ---- a committed vehicle ---------------------------------------------------------------------------
@@ -999,15 +1007,6 @@ def _max_speed_stopping_within(room_m: float, b: float, dt: float, scale: float)
         elif v1 / bd >= m + 1:
             best = max(best, (m + 1) * bd - 1e-9)
     return best
-
-
-@functools.lru_cache(maxsize=32)
-def _room_table(b: float, dt: float, v_max: float, u: float, sigmas: float) -> tuple[list[float], list[float]]:
-    """Speeds on a 1 cm/s grid and the room each needs to stop in after one more step at it, braking at
-    b with the fastest noise and `sigmas` of its spread (non-decreasing in the speed)."""
-    speeds = [k * 0.01 for k in range(int(v_max / 0.01) + 1)]
-    rooms = [w * dt + stop_distance_m(w, b, dt, 1.0 + u) + sigmas * brake_spread_m(w, b, dt, u) for w in speeds]
-    return rooms, speeds
 
 
 def _padded(arr: np.ndarray, n: int) -> np.ndarray:
