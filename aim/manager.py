@@ -194,9 +194,11 @@ def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m
 
 
 class ReservationTable:
-    """Owner of every tile at every step of the episode (-1: free)."""
+    """Owner of every tile at every step of the episode (-1: free). It starts with room for a short
+    episode and grows when a reservation reaches beyond that, so that a table sized for the longest
+    episode is not filled anew for every episode."""
 
-    def __init__(self, n_tiles: int, steps: int = 2048) -> None:
+    def __init__(self, n_tiles: int, steps: int = 512) -> None:
         self.owner = np.full((steps, n_tiles), -1, dtype=np.int16)
 
     def ensure(self, last_step: int) -> None:

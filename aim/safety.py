@@ -63,6 +63,7 @@ docs: README, "The safety filter".
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -314,27 +315,39 @@ class Supervisor:
         vmax = ctx.v_max_mps
         self.far_room_m = vmax * ctx.dt_s + self._stop_far(vmax)
         """Room beyond which a vehicle can stop even from v_max after the next step [m]."""
+        bd = ctx.accel_limit_mps2 * ctx.dt_s
+        pieces = range(int(vmax / bd) + 1) if noisy else ()
+        self.piece_starts_m = [m * bd * ctx.dt_s + self._stop_far(m * bd) for m in pieces]
+        """Under noise, `_max_speed_within`'s distance at the first speed of each number of braking steps."""
+        self._dt, self._vmax = ctx.dt_s, vmax
+        self.box_entry = [r.box_entry_m for r in ctx.routes]
+        self.route_len = [r.length_m for r in ctx.routes]
+        self.origins = [r.origin for r in ctx.routes]
+        """Per vehicle, for the per-step checks in plain floats."""
 
     # ---- each step ---------------------------------------------------------------------------------
     def correct(self, obs: Observation, proposed: np.ndarray) -> np.ndarray:
         """The accelerations to command: each proposal kept where it keeps the invariant, else the nearest
         one that does."""
-        ctx, lim = self.ctx, self.ctx.accel_limit_mps2
-        step = int(round(obs.time_s / ctx.dt_s))
+        ctx = self.ctx
+        lim, dt, vmax = ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps
+        step = int(round(obs.time_s / dt))
         driving = [i for i, st in enumerate(obs.status_codes) if st == DRIVING]
         self._release(obs, driving, step)
         if self.cfg.check_invariant:
             self._assert_invariant(obs, driving, step)
         self._was_flagged, self._flagged = self._flagged, set()
         self._step, self._obs, self._futures, self._future_lists = step, obs, {}, {}
-        order = sorted(driving, key=lambda i: ctx.routes[i].box_entry_m - obs.route_pos[i])
+        pos, entry = obs.route_pos, self.box_entry
+        order = sorted(driving, key=lambda i: entry[i] - pos[i])
         leaders = self._leaders(obs, driving)
         props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
+        speed, tubes, n_props = obs.speed, self.tubes, len(props)
         for i in order:
-            a_p = props[i] if i < len(props) else 0.0
-            a_p = self._effective(i, 0.0 if a_p != a_p else min(max(a_p, -lim), lim))
-            a = self._committed_accel(i, a_p) if self.tubes[i] is not None else self._free_accel(i, a_p, leaders)
-            a = self._effective(i, a)
+            a_p = props[i] if i < n_props else 0.0
+            a_p = _carried_out(speed[i], 0.0 if a_p != a_p else min(max(a_p, -lim), lim), dt, vmax)
+            a = self._committed_accel(i, a_p) if tubes[i] is not None else self._free_accel(i, a_p, leaders)
+            a = _carried_out(speed[i], a, dt, vmax)
             out[i] = a
             if abs(a - a_p) > 1e-9:
                 stats.changed += 1
@@ -342,29 +355,22 @@ class Supervisor:
         stats.steps += len(order)
         return np.array(out)
 
-    def _effective(self, i: int, a: float) -> float:
-        """The acceleration the commanded speed carries out: v + a dt clipped to [0, v_max], so that a
-        proposal beyond the speed limit and the limit itself count as the same command."""
-        v, dt = self._obs.speed[i], self.ctx.dt_s
-        w = v + a * dt
-        return a if 0.0 <= w <= self.ctx.v_max_mps else ((self.ctx.v_max_mps if w > 0 else 0.0) - v) / dt
-
     def _leaders(self, obs: Observation, driving: list[int]) -> dict[int, int]:
         """Each driving vehicle's nearest driving vehicle ahead on its arm; and, kept for this step, the
         next vehicle still to enter each arm behind the last one on it."""
-        routes, out, last = self.ctx.routes, {}, {}
-        for i in sorted(driving, key=lambda i: -obs.route_pos[i]):
-            arm = routes[i].origin
+        origins, pos, out, last = self.origins, obs.route_pos, {}, {}
+        for i in sorted(driving, key=pos.__getitem__, reverse=True):
+            arm = origins[i]
             if arm in last:
                 out[i] = last[arm]
             last[arm] = i
         self._followed = set(out.values()) if self.cfg.early_offers else set()  # only early offers ask
         self._followers = {j: i for i, j in out.items()}
-        self._entrants = {}
-        for j, st in enumerate(obs.status_codes):
-            arm = routes[j].origin
-            if st == WAITING and arm in last and last[arm] not in self._entrants:
-                self._entrants[last[arm]] = j
+        self._entrants = entrants = {}
+        if WAITING in obs.status_codes:
+            for j, st in enumerate(obs.status_codes):
+                if st == WAITING and origins[j] in last and last[origins[j]] not in entrants:
+                    entrants[last[origins[j]]] = j
         return out
 
     # ---- a free vehicle ----------------------------------------------------------------------------
@@ -475,18 +481,38 @@ class Supervisor:
         return (v1 / (1.0 + u) - self._obs.speed[i]) / ctx.dt_s
 
     def _max_speed_within(self, room_m: float, other_sigma_m: float = 0.0) -> float:
-        """The largest speed v1 with v1 dt + `_stop_far`(v1) <= room_m (-1 if the room is negative)."""
+        """The largest speed v1 with v1 dt + `_stop_far`(v1) <= room_m (-1 if the room is negative).
+        Under noise the spread depends on the number m of braking steps alone, so the distance is linear
+        in v1 for each m and jumps up where m grows: search m, then solve its piece."""
         ctx = self.ctx
-        if ctx.speed_noise <= 0:
-            return _max_speed_stopping_within(room_m, ctx.accel_limit_mps2, ctx.dt_s, 1.0)
-        if room_m < -1e-6:  # the spread is not linear in the speed: bisection on it
+        b, dt, u = ctx.accel_limit_mps2, ctx.dt_s, ctx.speed_noise
+        if u <= 0:
+            return _max_speed_stopping_within(room_m, b, dt, 1.0)
+        if room_m < -1e-6:
             return -1.0
-        lo, hi = 0.0, ctx.v_max_mps
-        for _ in range(30):
-            mid = (lo + hi) / 2
-            fits = mid * ctx.dt_s + self._stop_far(mid, other_sigma_m) <= room_m + 1e-9
-            lo, hi = (mid, hi) if fits else (lo, mid)
-        return lo
+        fits = lambda v: v * dt + self._stop_far(v, other_sigma_m) <= room_m + 1e-9
+        if not fits(0.0):
+            return 0.0
+        bd, vmax = b * dt, ctx.v_max_mps
+        if other_sigma_m <= 0:  # the last m whose first speed fits
+            low = bisect.bisect_right(self.piece_starts_m, room_m + 1e-9) - 1
+        else:
+            low, high = 0, int(vmax / bd)
+            while low < high:
+                mid = (low + high + 1) // 2
+                low, high = (mid, high) if fits(mid * bd) else (low, mid - 1)
+        m, start = low, low * bd
+        sigma = brake_spread_m(start, b, dt, u)
+        sigma = self.cfg.noise_sigmas * (math.hypot(sigma, other_sigma_m) if other_sigma_m > 0 else sigma)
+        scale = 1.0 + u
+        v = (room_m - sigma + scale * dt * bd * m * (m + 1) / 2) / (dt + scale * dt * m)
+        v = min(max(v, start), (m + 1 - 2e-9) * bd, vmax)  # the last speed braking counts m steps for
+        if fits(v):
+            return v
+        for _ in range(40):  # rounding at the piece's end: bisect between its start, which fits, and v
+            mid = (start + v) / 2
+            start, v = (mid, v) if fits(mid) else (start, mid)
+        return start
 
     def _least_future(self, j: int) -> np.ndarray:
         """The least positions vehicle j can be at in the coming steps, whatever it is commanded."""
@@ -684,22 +710,25 @@ class Supervisor:
         """`_keeps_tube` for one acceleration without arrays where a bound settles it (None: it does not).
         Beyond its slack the slow edge moves on no faster than full acceleration from `lo_speed`, so i,
         from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
-        ctx, u, obs, hi, lo_list = self.ctx, self.ctx.speed_noise, self._obs, tube.hi_list, tube.lo_list
-        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
-        s, v = obs.route_pos[i], obs.speed[i]
-        if k < len(hi) and hi[k] < ctx.routes[i].length_m:  # the fast edge, while it is on the route
-            if s + next_speed(v, a, dt, vmax, u) * dt > hi[k] + 1e-6:
+        ctx, obs, hi, lo_list = self.ctx, self._obs, tube.hi_list, tube.lo_list
+        u, dt, vmax = ctx.speed_noise, self._dt, self._vmax
+        s, w = obs.route_pos[i], obs.speed[i] + a * dt
+        if k < len(hi) and hi[k] < self.route_len[i]:  # the fast edge, while it is on the route
+            fast = w * (1.0 + u)
+            if s + (vmax if fast > vmax else (0.0 if fast < 0.0 else fast)) * dt > hi[k] + 1e-6:
                 return False
         if k >= len(lo_list):
             return True
-        lo0 = lo_list[k]
-        v1 = next_speed(v, a, dt, vmax, -u)
+        lo0, v1 = lo_list[k], w * (1.0 - u)
+        v1 = vmax if v1 > vmax else (0.0 if v1 < 0.0 else v1)
         s1 = s + v1 * dt
         if s1 < lo0 - 1e-9:
             return False
-        edge_speed = tube.lo_speed_list[min(k, len(tube.lo_speed_list) - 1)]
+        speeds = tube.lo_speed_list
+        edge_speed = speeds[k] if k < len(speeds) else speeds[-1]
         if v1 >= edge_speed - 1e-9:
             return True
+        lim = ctx.accel_limit_mps2
         lag = _lag_m(v1, lim, dt, vmax) - _lag_m(edge_speed, lim, dt, vmax)
         return True if s1 - lo0 >= (1.0 - u) * lag + 1e-9 else None
 
@@ -984,6 +1013,13 @@ class Supervisor:
                 if s + self._stop_far(v) > line + 1e-6:
                     raise InvariantError(f"step {step}: free vehicle {i} at {s:.3f} m, {v:.3f} m/s cannot stop "
                                          f"before {line:.3f} m")
+
+
+def _carried_out(v: float, a: float, dt: float, v_max: float) -> float:
+    """The acceleration a commanded speed carries out from speed v: v + a dt clipped to [0, v_max], so
+    that a proposal beyond the speed limit and the limit itself count as the same command."""
+    w = v + a * dt
+    return a if 0.0 <= w <= v_max else ((v_max if w > 0 else 0.0) - v) / dt
 
 
 def _lag_m(v: float, a: float, dt: float, v_max: float) -> float:
