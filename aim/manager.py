@@ -12,6 +12,7 @@ speeds, or else stop at the line and leave it at the earliest free time; the ear
 the faster one on a tie. An accepted vehicle follows its plan exactly; a refused one keeps able to
 stop before the entry line, braking at most at the limit, and asks again after `retry_interval_s`.
 So every vehicle either holds a reservation of the box or can stop before it: the manager's safety.
+Human drivers get no plan; a plan is granted only if it keeps out of their way (`aim/humans.py`).
 `fcfs` is the paper's manager (two proposals, a refusal, a retry every 0.5 s), controller `aim-fcfs`.
 """
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from aim.humans import NEVER, Humans, held_after
 from aim.schedule import accel_time_s
 from aim.tiles import RouteCoverage, network_coverage
 from sumo_bridge.errors import ConfigError
@@ -61,12 +63,17 @@ class AimConfig:
     """Speeds, as fractions of v_max, at which an offer reaches the entry line after its hold."""
     offer_horizon_s: float = 60.0
     """Latest time after stopping at the line at which a stop-and-go offer may leave it [s]."""
+    human_accel_mps2: float = 1.5
+    """The most a human driver accelerates, as the manager assumes (the suite's SUMO drivers' accel)."""
+    human_decel_mps2: float = 4.5
+    """The hardest a human driver brakes, as the manager assumes (their emergency decel)."""
 
     def __post_init__(self) -> None:
         if not self.arrival_speed_fractions or any(not 0 < f <= 1 for f in self.arrival_speed_fractions):
             raise ConfigError(f"aim.arrival_speed_fractions must be a non-empty list of values in (0, 1], "
                               f"got {list(self.arrival_speed_fractions)}")
-        for name in ("tile_m", "retry_interval_s", "sample_m", "offer_speed_step_mps", "offer_horizon_s"):
+        for name in ("tile_m", "retry_interval_s", "sample_m", "offer_speed_step_mps", "offer_horizon_s",
+                     "human_accel_mps2", "human_decel_mps2"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"aim.{name} must be > 0, got {getattr(self, name)}")
         for name in ("static_buffer_m", "time_buffer_inner_s", "time_buffer_edge_s", "stop_margin_m",
@@ -184,7 +191,9 @@ def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m
     room = stop_at_m - pos_m - brake.sum() * dt_s
     if room < -1e-9 and speed_mps > 0:
         return None
-    cruise = int(room // (speed_mps * dt_s)) if speed_mps > 0 else 0
+    # Held at a crawl it would stand for ever before reaching the point: at most as long as the route
+    # takes at one braking step's speed, then it stands where it is.
+    cruise = min(int(room // (speed_mps * dt_s)), int(route_length_m / (step * dt_s))) if speed_mps > 0 else 0
     k = np.arange(1, int((math.sqrt(2 * max(route_length_m - pos_m, 0.0) / accel_mps2) + v_max_mps / accel_mps2)
                           / dt_s) + 3)
     v = np.concatenate(([speed_mps], np.full(cruise, speed_mps), brake, np.minimum(k * step, v_max_mps)))
@@ -282,6 +291,9 @@ class AimController:
         self._offer_holds, self._offer_arrivals = offer_grid(context.v_max_mps, c.offer_speed_step_mps,
                                                              c.arrival_speed_fractions)
         self._next_ask_step = 0
+        self.humans = Humans(context, self.cover, self.buffer_steps, self.grid.n_tiles, c.human_accel_mps2,
+                             c.human_decel_mps2)
+        """The human drivers: never planned for, kept out of the way of (`_clear_of_humans`)."""
 
     # ---- each step ---------------------------------------------------------------------------------
     def act(self, obs: Observation) -> np.ndarray:
@@ -290,6 +302,9 @@ class AimController:
         status, plans = obs.status_codes, self.plans
         driving = [i for i, st in enumerate(status) if st == DRIVING]
         self._obs, self._driving = obs, driving
+        if self.humans:
+            self.humans.begin(obs, step)
+            self._next_ask_step = step  # a human's move can free the box at any step
         if step >= self._next_ask_step:
             for i in self._askers(obs, driving, step):
                 self._request(i, obs, step)
@@ -298,6 +313,8 @@ class AimController:
         accel = [0.0] * len(plans)
         for i in driving:
             plan = plans[i]
+            if self.humans.flags[i]:
+                continue
             if plan is not None:
                 k = step - plan.start_step + 1
                 target = plan.speed_list[k] if k < len(plan.speed_list) else self.ctx.v_max_mps
@@ -314,7 +331,7 @@ class AimController:
         front_unreserved: dict[str, int] = {}
         for i in sorted(driving, key=lambda i: -obs.route_pos[i]):
             arm = routes[i].origin
-            if self.plans[i] is None and arm not in front_unreserved:
+            if self.plans[i] is None and arm not in front_unreserved and not self.humans.flags[i]:
                 front_unreserved[arm] = i
         due = [i for i in front_unreserved.values() if step >= self.next_request[i]]
         return sorted(due, key=lambda i: routes[i].box_entry_m - obs.route_pos[i])
@@ -327,12 +344,40 @@ class AimController:
         plan, (steps, tiles) = granted
         self.table.reserve(steps, tiles, i)
         self.plans[i] = plan
+        if self.humans:
+            self.humans.changed()  # the humans behind i now follow its plan
 
     def _granted(self, i: int, plan: Plan) -> tuple[Plan, tuple[np.ndarray, np.ndarray]] | None:
         cells = tile_cells(plan, self.cover[i], self.buffer_steps)
         ok = (self.table.is_free(*cells) and self._spaced(i, plan)
-              and (not self.cfg.offers or self._clear_behind(i, plan)))
+              and (not self.cfg.offers or self._clear_behind(i, plan))
+              and (not self.humans or self._clear_of_humans(i, plan, cells)))
         return (plan, cells) if ok else None
+
+    def _earliest(self, plans: dict[int, Plan]):
+        """A lower bound on the step at which vehicle j's front reaches each position: its plan's (`plans`
+        stands in for some), or, without one, never beyond the point it stops at."""
+        def at(j: int, ys: np.ndarray) -> np.ndarray:
+            plan = plans.get(j, self.plans[j])
+            if plan is not None:
+                return plan.start_step + np.searchsorted(plan.pos_m, ys, side="left")
+            line = self.ctx.routes[j].box_entry_m - self.cfg.stop_margin_m
+            return np.where(ys > line + 1e-6, NEVER, self.humans.step)
+        return at
+
+    def _clear_of_humans(self, i: int, plan: Plan, cells: tuple[np.ndarray, np.ndarray]) -> bool:
+        """No tile of the plan is held when a human driver may be in it, it keeps its spacing to each
+        one it shares a lane with, and the humans behind i on its arm, free to follow it from now on, can
+        get into no tile before the vehicles holding it (other than those they follow) have left."""
+        humans, (steps, tiles) = self.humans, cells
+        if np.any(steps >= humans.block(i, self._earliest({}))[tiles]):
+            return False
+        for h in humans.behind(i):
+            if held_after(self.table.owner, humans.first(h, self._earliest({i: plan}), cache=False),
+                          set(humans.ahead(h))):
+                return False
+        pos = plan.pos_m[humans.step - plan.start_step:]
+        return humans.spaced(i, pos, pos, self.ctx.vehicle_length_m + self.cfg.follow_gap_m)
 
     def _clear_behind(self, i: int, plan: Plan) -> bool:
         """An offer slower than accelerating leaves room for whoever comes behind on the arm: every driving
@@ -415,8 +460,10 @@ class AimController:
             for wait in shifts[self.table.free_shifts(steps, tiles, shifts)].tolist():
                 plan = Plan(step, np.insert(v, stand + 1, np.zeros(wait)),
                             np.insert(s, stand + 1, np.full(wait, s[stand])))
-                if self._spaced(i, plan) and self._clear_behind(i, plan):
-                    return plan, (steps + wait, tiles)
+                cells = (steps + wait, tiles)
+                if (self._spaced(i, plan) and self._clear_behind(i, plan)
+                        and (not self.humans or self._clear_of_humans(i, plan, cells))):
+                    return plan, cells
                 tries -= 1
                 if not tries:  # the lanes, not the box, hold it back: ask again next time
                     return None
@@ -482,6 +529,8 @@ class AimReplanController(AimController):
     labels_any_state = True
 
     def reset(self, context: EpisodeContext) -> None:
+        if context.scenario.has_humans:
+            raise ConfigError(f"controller '{self.name}' does not plan around human drivers: use 'aim'")
         super().reset(context)
         self._held: dict[int, tuple[Plan, tuple[np.ndarray, np.ndarray]]] = {}
         """Each vehicle's plan and (step, tile) cells reserved at the last step, cleared at the next."""

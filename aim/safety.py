@@ -38,6 +38,9 @@ no two footprints meet while the invariant holds. Why the filter can always keep
   soon as its tube is refused, slowing early and gently as AIM's own requests do. Only the last: a
   slow profile ahead of a free vehicle could squeeze it between the profile and the next entrant.
 
+Human drivers (mixed traffic) are not corrected: a tube is reserved only if it keeps out of their way
+(`aim/humans.py`, `_clear_of_humans`), so no footprint meets theirs either.
+
 Liveness: a committed vehicle's slow edge leaves the route in bounded time, and its reservation goes
 with it (a tile's cells are given back as soon as the vehicle has passed them), so a free vehicle that
 the inner controller wants to move gets a reservation once the box in front of it is free. A vehicle
@@ -72,6 +75,7 @@ import numpy as np
 from aim.manager import ReservationTable, offer_grid, slow_choices, slow_profiles
 from aim.tiles import network_coverage
 from sumo_bridge.errors import ConfigError
+from aim.humans import NEVER, Humans, held_after
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
 FILTER_SUFFIX = "+filter"
@@ -124,6 +128,10 @@ class FilterConfig:
     noise_sigmas: float = 4.0
     """Under velocity noise the braking distances and the slow edge keep this many standard deviations
     of the noise's spread (independent draws each step) beyond their values at the noise's bound."""
+    human_accel_mps2: float = 1.5
+    """The most a human driver accelerates, as the filter assumes (the suite's SUMO drivers' accel)."""
+    human_decel_mps2: float = 4.5
+    """The hardest a human driver brakes, as the filter assumes (their emergency decel)."""
     check_invariant: bool = False
     """Test mode: raise InvariantError when a state breaks the invariant that the filter had not
     already counted as infeasible."""
@@ -132,7 +140,8 @@ class FilterConfig:
         if not self.arrival_speed_fractions or any(not 0 < f <= 1 for f in self.arrival_speed_fractions):
             raise ConfigError(f"filter.arrival_speed_fractions must be a non-empty list of values in (0, 1], "
                               f"got {list(self.arrival_speed_fractions)}")
-        for name in ("tile_m", "sample_m", "commit_retry_s", "commit_min_accel_mps2", "offer_speed_step_mps"):
+        for name in ("tile_m", "sample_m", "commit_retry_s", "commit_min_accel_mps2", "offer_speed_step_mps",
+                     "human_accel_mps2", "human_decel_mps2"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"filter.{name} must be > 0, got {getattr(self, name)}")
         for name in ("commit_slack_s", "exit_slack_s", "noise_sigmas", "stop_margin_m", "follow_gap_m", "static_buffer_m", "time_buffer_inner_s",
@@ -324,6 +333,9 @@ class Supervisor:
         self.route_len = [r.length_m for r in ctx.routes]
         self.origins = [r.origin for r in ctx.routes]
         """Per vehicle, for the per-step checks in plain floats."""
+        self.humans = Humans(ctx, self.cover, self.buffer_steps, grid.n_tiles, c.human_accel_mps2, c.human_decel_mps2)
+        """The human drivers: never corrected, kept out of the way of (`_clear_of_humans`)."""
+        self.human = self.humans.flags
 
     # ---- each step ---------------------------------------------------------------------------------
     def correct(self, obs: Observation, proposed: np.ndarray) -> np.ndarray:
@@ -338,8 +350,11 @@ class Supervisor:
             self._assert_invariant(obs, driving, step)
         self._was_flagged, self._flagged = self._flagged, set()
         self._step, self._obs, self._futures, self._future_lists = step, obs, {}, {}
-        pos, entry = obs.route_pos, self.box_entry
+        pos, entry, human = obs.route_pos, self.box_entry, self.human
         order = sorted(driving, key=lambda i: entry[i] - pos[i])
+        if self.humans:
+            order = [i for i in order if not human[i]]
+            self.humans.begin(obs, step)
         leaders = self._leaders(obs, driving)
         props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
         speed, tubes, n_props = obs.speed, self.tubes, len(props)
@@ -381,7 +396,7 @@ class Supervisor:
         lead_ok = leader is None or self._behind_one(i, leader, a_p)
         room = self._room_behind(i, entrant)
         low_ok = room is None or room(a_p)
-        front_free = leader is None or self.tubes[leader] is not None
+        front_free = leader is None or self.tubes[leader] is not None or self._gone_in(leader)
         if (self.cfg.early_offers and front_free and i not in self._followed and self._offering()
                 and self._step >= self.next_commit[i] and self._fits(i, self._accelerating_tube(i)) is None):
             self.next_commit[i] = self._step + self.retry_steps
@@ -521,6 +536,9 @@ class Supervisor:
             rest = tube.lo[self._step + 1 - tube.start:] if tube is not None else ()
             if len(rest):
                 self._futures[j] = rest
+            elif self.human[j]:  # braking at its hardest
+                s, v = self._obs.route_pos[j], self._obs.speed[j]
+                self._futures[j] = brake_positions(s, v, self.cfg.human_decel_mps2, ctx.dt_s, 1.0)
             else:  # free, or (pushed by noise) still on the route when its slow edge has left it
                 s, v = self._obs.route_pos[j], self._obs.speed[j]
                 self._futures[j] = brake_positions(s, v, ctx.accel_limit_mps2, ctx.dt_s, 1.0 - ctx.speed_noise)
@@ -534,6 +552,9 @@ class Supervisor:
             least = self._least_future(j)
             return float(least[0]), float(least[-1])
         s, v, u = self._obs.route_pos[j], self._obs.speed[j], ctx.speed_noise
+        if self.human[j]:
+            b = self.cfg.human_decel_mps2
+            return s + max(v - b * ctx.dt_s, 0.0) * ctx.dt_s, s + stop_distance_m(v, b, ctx.dt_s, 1.0)
         first = s + next_speed(v, -ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps, -u) * ctx.dt_s
         return first, s + self._stop_near(v)
 
@@ -552,7 +573,7 @@ class Supervisor:
                 return False
             if stop <= last - self.spacing_m + 1e-9:
                 return True
-            return self._pair_clear(s1, v1, self._obs.route_pos[j], self._obs.speed[j])
+            return not self.human[j] and self._pair_clear(s1, v1, self._obs.route_pos[j], self._obs.speed[j])
         return self._behind_tube(j, s1, v1, stop)
 
     def _pair_clear(self, s_back: float, v_back: float, s_front: float, v_front: float) -> bool:
@@ -611,7 +632,7 @@ class Supervisor:
             u = self.ctx.speed_noise
             by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self.ctx.dt_s
             by_stop = self._stop_bound(i, last - self.spacing_m)
-            if u > 0:  # or by the pair's spread (`_pair_clear`)
+            if u > 0 and not self.human[j]:  # or by the pair's spread (`_pair_clear`)
                 pair_last, sigma_m = self._pair_front(self._obs.route_pos[j], self._obs.speed[j])
                 by_stop = max(by_stop, self._stop_bound(i, pair_last, sigma_m))
             return min(by_next, by_stop, a_p)
@@ -867,7 +888,10 @@ class Supervisor:
         held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
                                np.cumsum(self.table.owner[base:top + 1, tiles] >= 0, axis=0)))
         cols = np.arange(len(tiles))
-        return np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+        free = np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+        if self.humans:  # and out of each tile before a human driver may be in it
+            free &= np.all(last < self.humans.block(i, self._earliest({}))[tiles][None, :], axis=1)
+        return free
 
     def _profile_tube(self, i: int, pos: np.ndarray, speed: np.ndarray) -> Tube:
         """An offered profile as a tube: both edges the profile, except that once the box's tiles are
@@ -905,6 +929,8 @@ class Supervisor:
         cells, held = fit
         self.tubes[i] = tube
         self.table.reserve(*cells, i)
+        if self.humans:
+            self.humans.changed()  # the humans behind i now follow its tube
         self.held[i] = held
         self.release_at[i] = float(held[0][0]) if len(held[0]) else -math.inf
         return True
@@ -918,6 +944,8 @@ class Supervisor:
         for j, other in enumerate(self.tubes):
             if other is not None and j != i and self._obs.status_codes[j] == DRIVING and not self._spaced(i, tube, j, other):
                 return None
+        if self.humans and not self._clear_of_humans(i, tube, cells):
+            return None
         return cells, held
 
     def _cells(self, i: int, tube: Tube) -> tuple[tuple[np.ndarray, np.ndarray], list]:
@@ -993,11 +1021,41 @@ class Supervisor:
             else:
                 self.release_at[i] = float(s_out[done])
 
+    # ---- human drivers (`aim/humans.py`) ------------------------------------------------------------------
+    def _gone_in(self, j: int) -> bool:
+        """A human leader whose rear has entered the box: from there the tiles and `_clear_of_humans` keep
+        the vehicle behind it out of its way, so that vehicle may ask for a tube."""
+        return self.human[j] and self._obs.route_pos[j] - self.ctx.vehicle_length_m >= self.box_entry[j]
+
+    def _earliest(self, tubes: dict[int, Tube]):
+        """A lower bound on the step at which commanded vehicle j's front reaches each position: a
+        committed one's fast edge (`tubes` stands in for some), a free one never beyond its line."""
+        def at(j: int, ys: np.ndarray) -> np.ndarray:
+            tube = tubes.get(j, self.tubes[j])
+            if tube is not None:
+                return tube.start + np.searchsorted(tube.hi, ys, side="left")
+            return np.where(ys > self._line(j) + 1e-6, NEVER, self._step)
+        return at
+
+    def _clear_of_humans(self, i: int, tube: Tube, cells: tuple[np.ndarray, np.ndarray]) -> bool:
+        """No tile of i's tube is held when a human driver may be in it, i keeps its spacing to each one
+        it shares a lane with, and the humans behind i on its arm, free to follow its tube from now on,
+        can get into no tile before the vehicles holding it (other than those they follow) have left."""
+        humans, steps, tiles = self.humans, *cells
+        if len(steps) and np.any(steps >= humans.block(i, self._earliest({}))[tiles]):
+            return False
+        for h in humans.behind(i):
+            if held_after(self.table.owner, humans.first(h, self._earliest({i: tube}), cache=False),
+                          set(humans.ahead(h))):
+                return False
+        n = tube.end - self._step + 1
+        return humans.spaced(i, tube.at(self._step, n, "hi"), tube.at(self._step, n, "lo"), self.spacing_m)
+
     # ---- the invariant, for tests ------------------------------------------------------------------------
     def _assert_invariant(self, obs: Observation, driving: list[int], step: int) -> None:
         ctx = self.ctx
         for i in driving:
-            if i in self._flagged:
+            if i in self._flagged or self.human[i]:
                 continue
             s, v, tube = obs.route_pos[i], obs.speed[i], self.tubes[i]
             if tube is not None:

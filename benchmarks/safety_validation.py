@@ -2,6 +2,7 @@
 
 Usage: python benchmarks/safety_validation.py --controller aim+filter [--runs 5:1000,3:300,8:300,12:300]
        [--noise 0.02] [--flow 10] [--model RUN] [--check-invariant] [--workers 2]
+       [--human-share P --human-sigma S]
 
 Prints one line per (network, vehicles): collisions by either check (SUMO's, geometric), stuck
 episodes, the largest executed |acceleration|, mean length and delay and, for a filtered controller,
@@ -24,7 +25,8 @@ def report(label: str, ep, seconds: float) -> None:
     if ep["interventions"].notna().any():
         extra = (f" interventions={ep.interventions.mean():.3f} correction={ep.mean_correction_mps2.mean():.2f}"
                  f" infeasible_steps={int(ep.filter_infeasible.sum())}")
-    print(f"{label}: collisions={int(ep.collision.sum())} (sumo {int(ep.collision_sumo.sum())}, geometric "
+    print(f"{label}: collisions={int(ep.collision.sum())} (with a human {int(ep.collision_with_human.sum())}, "
+          f"sumo {int(ep.collision_sumo.sum())}, geometric "
           f"{int(ep.collision_geometric.sum())}, pairs {int(ep.collisions.sum())}) stuck={int(ep.stuck.sum())} "
           f"max|a|={ep.max_abs_accel_mps2.max():.4f} mean length={ep.length_s.mean():.2f}s "
           f"mean delay={ep.mean_delay_s.mean():.2f}s vehicles={int(ep.vehicles_entered.sum())}{extra} "
@@ -40,6 +42,8 @@ def main() -> None:
     p.add_argument("--model", default=None, help="trained model, for dt and dt+filter")
     p.add_argument("--check-invariant", action="store_true", help="the filter asserts its invariant each step")
     p.add_argument("--networks", default="four_way,three_way")
+    p.add_argument("--human-share", type=float, default=0.0, help="share of human-driven vehicles")
+    p.add_argument("--human-sigma", type=float, default=0.0, help="their driver imperfection")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
     runs = [tuple(int(x) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
@@ -48,17 +52,20 @@ def main() -> None:
         env = EnvConfig(network=network, speed_noise=args.noise)
         for n, m in runs:
             start = time.perf_counter()
-            job = SimulateJob(controller=args.controller, scenarios=m, env=env, scenario=ScenarioConfig(n_vehicles=n),
+            scen = ScenarioConfig(n_vehicles=n, human_share=args.human_share, human_sigma=args.human_sigma)
+            job = SimulateJob(controller=args.controller, scenarios=m, env=env, scenario=scen,
                               model_path=args.model, filter=fcfg, batch=50)
             ep, _ = simulate(job, workers=args.workers, progress=False)
-            report(f"{args.controller} {network} vehicles={n} noise={args.noise} scenarios={m}", ep,
+            mix = f" humans={args.human_share} sigma={args.human_sigma}" if args.human_share else ""
+            report(f"{args.controller} {network} vehicles={n} noise={args.noise}{mix} scenarios={m}", ep,
                    time.perf_counter() - start)
         if args.flow:
             start = time.perf_counter()
             flow_env = EnvConfig(network=network, speed_noise=args.noise, max_in_area=5, admit_until_s=300.0,
                                  max_episode_s=420.0, end_on_collision=False, remove_collided=True)
             job = SimulateJob(controller=args.controller, scenarios=args.flow, env=flow_env,
-                              scenario=ScenarioConfig(flow_s=300.0, flow_rate_vps=0.5), model_path=args.model,
+                              scenario=ScenarioConfig(flow_s=300.0, flow_rate_vps=0.5, human_share=args.human_share,
+                                                      human_sigma=args.human_sigma), model_path=args.model,
                               filter=fcfg, batch=args.flow)
             ep, _ = simulate(job, workers=args.workers, progress=False)
             report(f"{args.controller} {network} continuous 300 s noise={args.noise} runs={args.flow}", ep,

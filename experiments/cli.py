@@ -59,6 +59,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--human-share", type=_finite, default=0.0,
+                   help="probability that a vehicle is human-driven: SUMO's driver model moves it (default 0)")
+    p.add_argument("--human-sigma", type=_finite, default=0.0,
+                   help="driver imperfection of the human-driven vehicles, SUMO's sigma (default 0; SUMO's own 0.5)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -135,7 +139,8 @@ def workers_for(requested: int | None) -> int:
 def _job(args: argparse.Namespace, network: str, controller: str, trajectories: bool = False,
          net_file: str | None = None, model: str | None = None) -> SimulateJob:
     env = EnvConfig(network=network, speed_noise=getattr(args, "speed_noise", 0.0))
-    scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s)
+    scen = ScenarioConfig(n_vehicles=args.vehicles, time_step_s=env.dt_s, human_share=args.human_share,
+                          human_sigma=args.human_sigma)
     return SimulateJob(controller=controller, scenarios=args.scenarios, seed=args.seed, stream=args.stream,
                        env=env, scenario=scen, trajectories=trajectories, net_path=net_file, model_path=model,
                        batch=getattr(args, "batch", 100), target_return=getattr(args, "target_return", None),
@@ -149,7 +154,7 @@ def _check_stream(stream: str) -> None:
 
 def _validate(args: argparse.Namespace) -> None:
     _check_stream(args.stream)
-    ScenarioConfig(n_vehicles=args.vehicles)
+    ScenarioConfig(n_vehicles=args.vehicles, human_share=args.human_share, human_sigma=args.human_sigma)
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"cannot use {args.out} as the output folder: it is a file")
 

@@ -33,10 +33,11 @@ from sumo_bridge.types import DRIVING, Controller
 
 MAX_SCENARIOS = 10_000_000
 """Scenarios one simulation may ask for: more is refused before any runs."""
-EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "seed", "stream", "length_s", "return",
-                   "collision", "collision_sumo", "collision_geometric", "collisions", "mean_delay_s",
-                   "stopped_share", "stuck", "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2",
-                   "interventions", "mean_correction_mps2", "filter_infeasible")
+EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "humans", "seed", "stream", "length_s",
+                   "return", "collision", "collision_sumo", "collision_geometric", "collisions",
+                   "collision_with_human", "mean_delay_s", "stopped_share", "stuck", "vehicles_entered",
+                   "vehicles_left", "steps", "max_abs_accel_mps2", "interventions", "mean_correction_mps2",
+                   "filter_infeasible")
 TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
                       "route_pos_m", "length_m", "width_m", "accel_mps2")
 
@@ -103,10 +104,13 @@ def _env_for(job: SimulateJob, junction_type: str) -> IntersectionEnv:
 
 
 def _tiled_for(job: SimulateJob) -> TiledEnvs:
-    key = ("tiled", job.env, job.batch)
+    """The batch's copies of the net; a single one with human-driven vehicles, whose episodes each need a
+    simulation of their own (`IntersectionEnv.begin`)."""
+    copies = 1 if job.scenario.human_share > 0 else job.batch
+    key = ("tiled", job.env, copies)
     if key not in _ENVS or not _ENVS[key].session.is_current:
         _ENVS.clear()
-        _ENVS[key] = TiledEnvs(job.env, job.batch)
+        _ENVS[key] = TiledEnvs(job.env, copies)
         settle_heap()
     return _ENVS[key]
 

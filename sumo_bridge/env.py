@@ -16,7 +16,7 @@ from sumo_bridge.errors import ConfigError, InsertionError
 from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, copy_offset_m, copy_prefix, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
-from sumo_bridge.scenarios import STREAM_TAGS, Scenario, check_network
+from sumo_bridge.scenarios import HUMAN_TAG, STREAM_TAGS, Scenario, VehicleSpec, check_network
 from sumo_bridge.session import INSERT_OFFSET_M, StepEvents, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
@@ -86,6 +86,16 @@ class StepResult(NamedTuple):  # a NamedTuple: built every step, and cheaper tha
     """Pairs of vehicle indices found colliding in this step, by either check."""
 
 
+def sumo_seed(scenario: Scenario) -> int:
+    """SUMO's random seed for an episode its drivers take part in: the suite's fixed one where they drive
+    without imperfection (nothing is drawn), else one of the scenario's own, so that its drivers'
+    imperfection is the same whatever ran before it."""
+    if scenario.human_sigma <= 0:
+        return 0
+    tag = [HUMAN_TAG, STREAM_TAGS.get(scenario.stream, 0), scenario.seed, scenario.index]
+    return int(np.random.SeedSequence(tag).generate_state(1)[0] % (2**31 - 2)) + 1
+
+
 def free_flow_steps(route_pos_m: float, speed_mps: float, route: RoutePath, cfg: EnvConfig) -> int:
     """Steps a lone vehicle needs from here to leave, accelerating at the limit up to v_max."""
     s, v, steps = route_pos_m, speed_mps, 0
@@ -130,15 +140,17 @@ class IntersectionEnv:
         """Schedule an episode; its first observation comes with the next simulation step."""
         if scenario.network != self.cfg.network:
             raise ConfigError(f"scenario is for {scenario.network}, the env runs {self.cfg.network}")
+        sumo_drives = not drive or scenario.has_humans
         if self.copies > 1:
-            if not drive:
-                raise ConfigError("SUMO's own rules need a simulation of their own, not a tiled net")
+            if sumo_drives:
+                raise ConfigError("SUMO's own drivers need a simulation of their own per episode, not a tiled "
+                                  "net (human-driven vehicles: run them one episode at a time)")
             for vid in getattr(self, "ids", []):
                 self.session.remove(vid)
-        elif drive:
-            self.session.clear()
+        elif sumo_drives:
+            self.session.reload(sumo_seed(scenario))
         else:
-            self.session.reload()
+            self.session.clear()
         self.drive = drive
         self._noise = None
         if self.cfg.speed_noise > 0:
@@ -166,7 +178,11 @@ class IntersectionEnv:
             return
         start = self.session.step_index
         for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
-            self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps)
+            self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps, self._sigma(v))
+
+    def _sigma(self, v: VehicleSpec) -> float:
+        """Driver imperfection of vehicle v's type: the scenario's for a human driver, else none."""
+        return self.scenario.human_sigma if v.human else 0.0
 
     def _admit(self) -> None:
         """Continuous flow: let in the next vehicles while the area has room (they enter next step)."""
@@ -187,7 +203,7 @@ class IntersectionEnv:
             self._next_check_step = min(self._next_check_step, self.step_count + 1)
             v = self.scenario.vehicles[i]
             self.session.add_vehicle(self.ids[i], self.vehicle_routes[i].route_id, self.session.step_index,
-                                     v.entry_speed_mps)
+                                     v.entry_speed_mps, self._sigma(v))
             room -= 1
 
     def _arm_clear(self, i: int) -> bool:
@@ -203,6 +219,10 @@ class IntersectionEnv:
         # Per-vehicle state lives in plain lists: for at most 12 vehicles a step costs far less in
         # Python arithmetic than in numpy calls, and the step is the hot path of every tool.
         routes = self.vehicle_routes
+        self.human = tuple(v.human for v in self.scenario.vehicles)
+        """Per vehicle: driven by SUMO's driver model, never commanded."""
+        self._automated_ids = [vid for vid, h in zip(self.ids, self.human) if not h] if any(self.human) else []
+        """What a human driver does not yield to at the junction (docs/design.md, "Mixed traffic")."""
         self.status = [WAITING] * n
         self.driving: list[int] = []
         """Indices of the vehicles in the network, ascending."""
@@ -261,7 +281,10 @@ class IntersectionEnv:
         if self._noise is not None:
             u = self.cfg.speed_noise
             noise = self._noise.uniform(-u, u, size=len(self.speed)).tolist()
+        human = self.human
         for i in self.driving:
+            if human[i]:  # SUMO drives it; a command to it is ignored
+                continue
             a = accel_mps2[i]
             a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
             v = self.speed[i] + a * dt
@@ -321,8 +344,10 @@ class IntersectionEnv:
                 self._odometer_offset[i] = self._lane_offsets[i][lane] + lane_pos
                 self.free_flow[i] = free_flow_steps(self._odometer_offset[i], self.scenario.vehicles[i].entry_speed_mps,
                                                     self.vehicle_routes[i], self.cfg)
-                if self.drive:
+                if self.drive and not self.human[i]:
                     self.session.take_control(vid)
+                elif self.drive and self._automated_ids:
+                    self.session.ignore_at_junctions(vid, self._automated_ids)
         self.driving.sort()
 
     def _check_insertions(self) -> None:
@@ -388,7 +413,7 @@ class IntersectionEnv:
 
     def observation(self, reward: float = 0.0) -> Observation:
         return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.x), tuple(self.y), tuple(self.speed),
-                           tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status), reward)
+                           tuple(self.angle), self._dest, tuple(self.route_pos), tuple(self.status), reward, self.human)
 
     # ---- episode summary -----------------------------------------------------------------------
     def delays_s(self) -> np.ndarray:

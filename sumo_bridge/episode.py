@@ -81,6 +81,8 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collision_sumo": bool(env.collision_sumo),
         "collision_geometric": bool(env.collision_geometric),
         "collisions": len(env.collision_pairs),
+        "collision_with_human": any(env.human[i] or env.human[j] for i, j in env.collision_pairs),
+        "humans": sum(env.human),
         "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
         "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.context.routes])),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),

@@ -2,10 +2,13 @@
 
 Scenario `index` of seed `seed` in stream `stream` is always the same scenario: it is drawn from its
 own generator, `SeedSequence([stream tag, seed, index])`. The training and test streams have different
-tags, so their generators never coincide.
+tags, so their generators never coincide. Which vehicles are human-driven is drawn from a generator of
+its own, so that a human share leaves the arms, times and destinations as they are, and the mix of a
+larger share contains that of a smaller one.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -18,6 +21,8 @@ MAX_VEHICLES = 12
 STREAM_TAGS: dict[str, int] = {"train": 0x7A41, "test": 0x7E57, "collision": 0xC011, "rollout": 0xDA66,
                              "validation": 0x7A1D}
 """Entropy word that keeps each stream's generators apart."""
+HUMAN_TAG = 0x4D4E
+"""Entropy word of the generator that picks the human-driven vehicles."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +44,11 @@ class ScenarioConfig:
     long [s] (n_vehicles is then unused; the env's max_in_area lets them in)."""
     flow_rate_vps: float = 0.5
     """Arrival rate of continuous flow, a Poisson process over all arms [vehicles/s]."""
+    human_share: float = 0.0
+    """Probability that a vehicle is human-driven: SUMO's driver model and the junction's right of way
+    move it, and no controller can command it."""
+    human_sigma: float = 0.0
+    """Driver imperfection of the human-driven vehicles (SUMO's sigma; 0.5 is SUMO's default)."""
 
     def __post_init__(self) -> None:
         if self.flow_s < 0 or self.flow_rate_vps <= 0:
@@ -50,6 +60,9 @@ class ScenarioConfig:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.time_step_s <= 0:
             raise ConfigError(f"time_step_s must be > 0, got {self.time_step_s}")
+        for name in ("human_share", "human_sigma"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -60,6 +73,8 @@ class VehicleSpec:
     origin: str
     destination: str
     entry_speed_mps: float
+    human: bool = False
+    """Driven by SUMO's driver model, not commanded."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +86,12 @@ class Scenario:
     stream: str = "test"
     seed: int = 0
     index: int = 0
+    human_sigma: float = 0.0
+    """Driver imperfection of its human-driven vehicles."""
+
+    @property
+    def has_humans(self) -> bool:
+        return any(v.human for v in self.vehicles)
 
 
 def check_network(network: str) -> None:
@@ -147,11 +168,22 @@ def make_scenario(network: str, cfg: ScenarioConfig, stream: str, seed: int, ind
     rng = scenario_rng(stream, seed, index)
     if cfg.flow_s > 0:
         s = sample_flow(network, cfg, rng)
-        return Scenario(s.network, s.vehicles, stream, seed, index)
-    origins = None
-    if per_combination:
-        arms = NETWORKS[network].arms
-        k = index % len(arms) ** cfg.n_vehicles
-        origins = tuple(arms[(k // len(arms) ** p) % len(arms)] for p in reversed(range(cfg.n_vehicles)))
-    s = sample_scenario(network, cfg, rng, origins)
-    return Scenario(s.network, s.vehicles, stream, seed, index)
+    else:
+        origins = None
+        if per_combination:
+            arms = NETWORKS[network].arms
+            k = index % len(arms) ** cfg.n_vehicles
+            origins = tuple(arms[(k // len(arms) ** p) % len(arms)] for p in reversed(range(cfg.n_vehicles)))
+        s = sample_scenario(network, cfg, rng, origins)
+    return Scenario(s.network, _with_humans(s.vehicles, cfg, stream, seed, index), stream, seed, index,
+                    cfg.human_sigma if cfg.human_share > 0 else 0.0)
+
+
+def _with_humans(vehicles: tuple[VehicleSpec, ...], cfg: ScenarioConfig, stream: str, seed: int,
+                 index: int) -> tuple[VehicleSpec, ...]:
+    """Vehicle i is human-driven if draw i of the scenario's own human generator is below the share."""
+    if cfg.human_share <= 0:
+        return vehicles
+    rng = np.random.default_rng(np.random.SeedSequence([HUMAN_TAG, STREAM_TAGS[stream], seed, index]))
+    draws = rng.uniform(size=len(vehicles))
+    return tuple(dataclasses.replace(v, human=bool(u < cfg.human_share)) for v, u in zip(vehicles, draws))

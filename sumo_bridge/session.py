@@ -19,6 +19,9 @@ import libsumo  # noqa: E402  (SUMO_HOME must be set first)
 from libsumo import _libsumo  # noqa: E402
 
 VEHICLE_TYPE = "intersect_car"
+"""Every vehicle's type: commanded vehicles and, with no driver imperfection, SUMO's drivers alike."""
+HUMAN_TYPE = "intersect_human"
+"""The type of human-driven vehicles with driver imperfection (sigma > 0); otherwise the same."""
 INSERT_OFFSET_M = 0.1
 """With departPos=base SUMO puts an inserted vehicle's front this far beyond its length from the lane's
 start (measured with SUMO 1.28: 5.1 m for a 5 m car); a test checks it."""
@@ -109,6 +112,7 @@ class SumoSession:
         _HOLDER[:] = [self]
         self._define_vehicle_type()
         self._routes: dict[str, tuple[str, ...]] = {}
+        self._human_sigma = 0.0
 
     @property
     def is_current(self) -> bool:
@@ -139,15 +143,35 @@ class SumoSession:
             libsumo.route.add(route_id, list(edges))
             self._routes[route_id] = tuple(edges)
 
-    def add_vehicle(self, vehicle_id: str, route_id: str, depart_step: int, speed_mps: float) -> None:
-        """Schedule a vehicle to enter at the start of its route, back bumper on the lane's start."""
-        libsumo.vehicle.add(vehicle_id, route_id, typeID=VEHICLE_TYPE, depart=repr(depart_step * self.dt_s),
+    def add_vehicle(self, vehicle_id: str, route_id: str, depart_step: int, speed_mps: float,
+                    human_sigma: float = 0.0) -> None:
+        """Schedule a vehicle to enter at the start of its route, back bumper on the lane's start; with
+        `human_sigma` > 0 as a human driver of that imperfection (only one per simulation load)."""
+        vtype = VEHICLE_TYPE
+        if human_sigma > 0:
+            self._human_type(human_sigma)
+            vtype = HUMAN_TYPE
+        libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart=repr(depart_step * self.dt_s),
                             departLane="first", departPos="base", departSpeed=repr(float(speed_mps)))
+
+    def _human_type(self, sigma: float) -> None:
+        if self._human_sigma == sigma:
+            return
+        if self._human_sigma > 0:
+            raise ValueError(f"this load's human drivers have sigma {self._human_sigma}, not {sigma}")
+        libsumo.vehicletype.copy(VEHICLE_TYPE, HUMAN_TYPE)
+        libsumo.vehicletype.setImperfection(HUMAN_TYPE, sigma)
+        self._human_sigma = sigma
 
     def take_control(self, vehicle_id: str) -> None:
         """Hand the vehicle's speed to the caller: no SUMO safety checks, no lane changes."""
         libsumo.vehicle.setSpeedMode(vehicle_id, 0)
         libsumo.vehicle.setLaneChangeMode(vehicle_id, 0)
+
+    def ignore_at_junctions(self, vehicle_id: str, foe_ids: list[str]) -> None:
+        """Let SUMO's driver of the vehicle pass the junction without yielding to these foes (it still
+        follows any vehicle ahead of it on its lane)."""
+        libsumo.vehicle.setParameter(vehicle_id, "junctionModel.ignoreIDs", " ".join(foe_ids))
 
     def set_speeds(self, vehicle_ids: list[str], speed_mps: list[float]) -> None:
         """Speeds for the next step; each must be >= 0 (a negative one hands the vehicle back to SUMO)."""
@@ -188,15 +212,21 @@ class SumoSession:
         libsumo.simulation.clearPending()
         libsumo.simulationStep()
 
-    def reload(self) -> None:
-        """Reload the net: time 0, fresh random number generators and signals, no vehicles.
+    def reload(self, seed: int = 0) -> None:
+        """Reload the net: time 0, fresh random number generators (seeded with `seed`) and signals, no
+        vehicles.
 
         SUMO's own driver and junction models carry state across episodes that even `loadState`
         keeps (the same scenario repeated gives other lengths; docs/design.md), so an episode they
-        drive starts from a fresh load.
-        Episodes driven from Python need only `clear`.
+        drive, wholly or in part, starts from a fresh load.
+        Episodes driven from Python alone need only `clear`.
         """
-        libsumo.simulation.load(self._command[1:])
+        cmd = self._command[1:]
+        if seed:
+            k = cmd.index("--seed")
+            cmd = [*cmd[:k + 1], str(seed), *cmd[k + 2:]]
+        libsumo.simulation.load(cmd)
+        self._human_sigma = 0.0
         self._define_vehicle_type()
         for route_id, edges in self._routes.items():
             libsumo.route.add(route_id, list(edges))

@@ -25,10 +25,11 @@ class Observation:
     steps of most controllers need only a few of them. Slots only: one is made every step.
     """
 
-    __slots__ = ("time_s", "x", "y", "speed", "angle", "dest", "route_pos", "status_codes", "reward", "_arrays")
+    __slots__ = ("time_s", "x", "y", "speed", "angle", "dest", "route_pos", "status_codes", "reward", "human",
+                 "_arrays")
 
     def __init__(self, time_s: float, x: tuple, y: tuple, speed: tuple, angle: tuple, dest: tuple,
-                 route_pos: tuple, status_codes: tuple, reward: float = 0.0) -> None:
+                 route_pos: tuple, status_codes: tuple, reward: float = 0.0, human: tuple | None = None) -> None:
         self.time_s = time_s
         """Episode time: 0 when the first vehicle enters [s]."""
         # Flat tuples of floats: the garbage collector stops tracking those, and an episode keeps
@@ -37,6 +38,8 @@ class Observation:
         self.route_pos, self.status_codes = route_pos, status_codes
         self.reward = reward
         """Reward of the step that led here (0 at the start of an episode)."""
+        self.human = human if human is not None else (False,) * len(status_codes)
+        """Per vehicle: human-driven (SUMO moves it; a command to it is ignored). One tuple per episode."""
         self._arrays: dict[str, np.ndarray] | None = None
 
     def _cached(self, name: str, make) -> np.ndarray:

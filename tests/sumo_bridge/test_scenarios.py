@@ -59,3 +59,25 @@ def test_continuous_flow_scenarios_are_poisson_arrivals_over_the_window():
     times = [v.entry_time_s for v in s.vehicles]
     assert times == sorted(times) and times[0] == 0.0 and times[-1] <= 300.0
     assert all(v.origin != v.destination for v in s.vehicles)
+
+
+def test_human_drivers_are_drawn_apart_from_the_rest_and_nest_across_shares():
+    plain = [make_scenario("four_way", CFG, "test", 2, i) for i in range(200)]
+    flags = {}
+    for share in (0.0, 0.2, 0.5, 1.0):
+        mixed = [make_scenario("four_way", ScenarioConfig(human_share=share), "test", 2, i) for i in range(200)]
+        # arms, times and destinations are those of the scenario without humans
+        assert all([(v.origin, v.destination, v.entry_time_s) for v in m.vehicles]
+                   == [(v.origin, v.destination, v.entry_time_s) for v in p.vehicles] for m, p in zip(mixed, plain))
+        flags[share] = np.array([[v.human for v in m.vehicles] for m in mixed])
+    assert not flags[0.0].any() and flags[1.0].all()
+    assert 0.15 < flags[0.2].mean() < 0.25 and 0.45 < flags[0.5].mean() < 0.55
+    assert not (flags[0.2] & ~flags[0.5]).any()  # a human at 0.2 is a human at 0.5
+    assert make_scenario("four_way", ScenarioConfig(), "test", 2, 5) == plain[5]
+
+
+@pytest.mark.parametrize("field", ["human_share", "human_sigma"])
+def test_human_settings_outside_zero_one_are_refused(field):
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match=field):
+            ScenarioConfig(**{field: bad})

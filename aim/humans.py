@@ -1,0 +1,200 @@
+"""What a human driver can still do: bounds for the coordinators that must keep out of its way.
+
+A human-driven vehicle takes no commands. Of its future a coordinator knows bounds: it accelerates at
+most its type's accel up to v_max, brakes at most its emergency decel, and never passes the vehicle
+ahead of it on its lane (SUMO's car following); at the junction it does not yield to commanded
+vehicles (docs/design.md, "Mixed traffic"). From where it is, the earliest step at which its front can
+reach a point of its route is then a lower bound that only grows as it drives, until the vehicle ahead
+of it is released (a commanded one that commits to crossing). A commanded vehicle that is out of every
+tile before the earliest step a human can be in it never meets one there. Pure numpy, no SUMO.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from aim.tiles import RouteCoverage
+from sumo_bridge.routes import RoutePath
+from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
+
+NEVER = np.iinfo(np.int64).max // 4
+"""The step of a place a driver cannot reach (behind a vehicle that will not go on)."""
+
+Earliest = Callable[[int, np.ndarray], np.ndarray]
+"""A coordinator's lower bound on the step at which its vehicle j's front reaches each position."""
+
+
+def earliest_steps(s_m: float, v_mps: float, start_step: int, xs_m: np.ndarray, accel_mps2: float,
+                   dt_s: float, v_max_mps: float) -> np.ndarray:
+    """For each route position in `xs_m`, the earliest step at which a front at `s_m` with speed `v_mps`
+    at `start_step` can be there, accelerating at `accel_mps2` up to v_max (the simulator's update:
+    position += next speed x dt)."""
+    xs_m = np.asarray(xs_m, dtype=float)
+    if not len(xs_m):
+        return np.zeros(0, dtype=np.int64)
+    end, s, v, track = float(xs_m.max()), s_m, v_mps, [s_m]
+    while s < end:
+        v = min(v + accel_mps2 * dt_s, v_max_mps)
+        s += v * dt_s
+        track.append(s)
+    return start_step + np.searchsorted(np.array(track), xs_m, side="left").astype(np.int64)
+
+
+def behind_leader(own_steps: np.ndarray, xs_m: np.ndarray, box_entry_m: float, length_m: float,
+                  leader_steps: Callable[[np.ndarray], np.ndarray], dt_s: float, v_max_mps: float) -> np.ndarray:
+    """`own_steps` bounded by the vehicle ahead on the arm: before the box the front stays behind the
+    leader's rear (`leader_steps(ys)`: the leader's earliest steps at positions ys); into the box no
+    earlier than the leader's rear has entered it, and from there at no more than v_max."""
+    xs_m = np.asarray(xs_m, dtype=float)
+    out = own_steps.copy()
+    before = xs_m < box_entry_m
+    if before.any():
+        out[before] = np.maximum(out[before], leader_steps(xs_m[before] + length_m))
+    if (~before).any():
+        enter = int(leader_steps(np.array([box_entry_m + length_m]))[0])
+        travel = np.floor((xs_m[~before] - box_entry_m) / (v_max_mps * dt_s)).astype(np.int64)
+        out[~before] = NEVER if enter >= NEVER else np.maximum(out[~before], enter + travel)
+    return out
+
+
+class Humans:
+    """The human drivers of one episode, as seen at one step: who is ahead of whom on each arm, and per
+    tile the first step each human may hold it (as a coordinator holds a plan's cells: from the step
+    before its front can enter the stretch, widened by the tile's time buffer)."""
+
+    def __init__(self, ctx: EpisodeContext, cover: list[RouteCoverage], buffer_steps: np.ndarray, n_tiles: int,
+                 accel_mps2: float, decel_mps2: float) -> None:
+        self.ctx, self.cover, self.buffer_steps, self.n_tiles = ctx, cover, buffer_steps, n_tiles
+        self.accel_mps2, self.decel_mps2 = accel_mps2, decel_mps2
+        self.flags = [v.human for v in ctx.scenario.vehicles]
+        self.indices = [i for i, h in enumerate(self.flags) if h]
+        self.entry_steps = [int(round(v.entry_time_s / ctx.dt_s)) for v in ctx.scenario.vehicles]
+
+    def __bool__(self) -> bool:
+        return bool(self.indices)
+
+    def begin(self, obs: Observation, step: int) -> None:
+        """A new step: what was worked out for the last one no longer holds."""
+        self.obs, self.step, self._cache = obs, step, {}
+        self._ahead: dict[int, list[int]] | None = None
+
+    def changed(self) -> None:
+        """A vehicle ahead of a human has been given a plan: its reach is worked out again."""
+        self._cache = {}
+
+    def ahead(self, i: int) -> list[int]:
+        """The vehicles ahead of i on its arm, nearest first: those driving by route position, then those
+        still to enter in their order."""
+        if self._ahead is None:
+            obs, routes, by_arm, self._ahead = self.obs, self.ctx.routes, {}, {}
+            for j, st in enumerate(obs.status_codes):
+                if st != LEFT:
+                    by_arm.setdefault(routes[j].origin, []).append(j)
+            for members in by_arm.values():
+                members.sort(key=lambda j: (obs.status_codes[j] != DRIVING, -obs.route_pos[j], self.entry_steps[j], j))
+                for k, j in enumerate(members):
+                    self._ahead[j] = members[:k][::-1]
+        return self._ahead.get(i, [])
+
+    def live(self) -> list[int]:
+        return [h for h in self.indices if self.obs.status_codes[h] != LEFT]
+
+    def earliest(self, h: int, xs_m: np.ndarray, automated: Earliest) -> np.ndarray:
+        """The earliest step at which human h's front can be at each of `xs_m`: at full acceleration from
+        where it is (or enters), behind the vehicle ahead of it until it is in the box."""
+        obs, ctx = self.obs, self.ctx
+        if obs.status_codes[h] == DRIVING:
+            s, v, start = obs.route_pos[h], obs.speed[h], self.step
+        else:
+            s, v = ctx.entry_pos_m, ctx.scenario.vehicles[h].entry_speed_mps
+            start = max(self.entry_steps[h], self.step + 1)
+        steps = earliest_steps(s, v, start, xs_m, self.accel_mps2, ctx.dt_s, ctx.v_max_mps)
+        ahead, box = self.ahead(h), ctx.routes[h].box_entry_m
+        if ahead and s < box:
+            j = ahead[0]
+            lead = (lambda ys: self.earliest(j, ys, automated)) if self.flags[j] else (lambda ys: automated(j, ys))
+            steps = behind_leader(steps, xs_m, box, ctx.vehicle_length_m, lead, ctx.dt_s, ctx.v_max_mps)
+        return steps
+
+    def first(self, h: int, automated: Earliest, cache: bool = True) -> np.ndarray:
+        """Per tile, the first step human h may hold it (NEVER where it cannot get)."""
+        if cache and h in self._cache:
+            return self._cache[h]
+        front = self.obs.route_pos[h] if self.obs.status_codes[h] == DRIVING else 0.0
+        cover = self.cover[h]
+        live = cover.s_out_m >= front
+        tiles, s_in = cover.tiles[live], cover.s_in_m[live]
+        k_in = self.earliest(h, s_in, automated) - 1
+        first = np.where(k_in >= NEVER - 1, NEVER,
+                         np.maximum(np.floor(k_in - self.buffer_steps[tiles]), self.step)).astype(np.int64)
+        out = np.full(self.n_tiles, NEVER, dtype=np.int64)
+        np.minimum.at(out, tiles, first)
+        if cache:
+            self._cache[h] = out
+        return out
+
+    def block(self, i: int, automated: Earliest) -> np.ndarray:
+        """Per tile, the first step any human not behind i on its arm may hold it."""
+        firsts = [self.first(h, automated) for h in self.live() if i not in self.ahead(h)]
+        return np.minimum.reduce(firsts) if firsts else np.full(self.n_tiles, NEVER, dtype=np.int64)
+
+    def behind(self, i: int) -> list[int]:
+        """The humans behind i on its arm."""
+        return [h for h in self.live() if i in self.ahead(h)]
+
+    def spaced(self, i: int, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float) -> bool:
+        """`spaced_from_human` for commanded vehicle i against every human driving on a lane it shares."""
+        routes, length = self.ctx.routes, self.ctx.vehicle_length_m
+        for h in self.live():
+            rh, ri = routes[h], routes[i]
+            ahead = h in self.ahead(i)
+            if self.obs.status_codes[h] != DRIVING or not (ahead or rh.destination == ri.destination):
+                continue
+            fast, slow = self.track(h, len(hi_m))
+            if not spaced_from_human(hi_m, lo_m, fast, slow, ri, rh, ahead, length, spacing_m):
+                return False
+        return True
+
+    def track(self, h: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Human h's fastest and slowest positions over the next n - 1 steps (the first is now): full
+        acceleration, and braking at its hardest and then standing."""
+        ctx, obs = self.ctx, self.obs
+        s, v, dt = obs.route_pos[h], obs.speed[h], ctx.dt_s
+        k = np.arange(1, n)
+        fast = s + dt * np.cumsum(np.minimum(v + k * self.accel_mps2 * dt, ctx.v_max_mps))
+        slow = s + dt * np.cumsum(np.maximum(v - k * self.decel_mps2 * dt, 0.0))
+        return np.concatenate(([s], fast)), np.concatenate(([s], slow))
+
+
+def held_after(owner: np.ndarray, first: np.ndarray, followed: set[int]) -> bool:
+    """Whether any tile of the reservation table `owner` is held, by a vehicle not in `followed`, at or
+    after its `first` step."""
+    for t in np.flatnonzero(first < NEVER).tolist():
+        col = owner[first[t]:, t]
+        held = col[col >= 0]
+        if len(held) and not set(held.tolist()) <= followed:
+            return True
+    return False
+
+
+def spaced_from_human(hi_m: np.ndarray, lo_m: np.ndarray, fast_m: np.ndarray, slow_m: np.ndarray, mine: RoutePath,
+                      theirs: RoutePath, ahead_on_arm: bool, length_m: float, spacing_m: float) -> bool:
+    """Whether a commanded vehicle's positions from now (fastest `hi_m`, slowest `lo_m`; NaN once it has
+    left) keep the spacing to a human's (`fast_m`, `slow_m`, `Humans.track`) on the lane they share:
+    behind its slowest on the arm where the human is ahead (on the whole route where it is the same),
+    and on a shared exit lane either behind its slowest or ahead of its fastest throughout."""
+    n = min(len(hi_m), len(fast_m))
+    hi, lo, fast, slow = hi_m[:n], lo_m[:n], fast_m[:n], slow_m[:n]
+    live = ~np.isnan(hi)
+    if ahead_on_arm:
+        on = live if mine.route_id == theirs.route_id else live & (slow - length_m < theirs.box_entry_m)
+        if np.any(hi[on] > slow[on] - spacing_m + 1e-9):
+            return False
+    if mine.destination == theirs.destination and mine.origin != theirs.origin:
+        x_hi, x_lo = hi - mine.box_exit_m, lo - mine.box_exit_m
+        x_fast, x_slow = fast - theirs.box_exit_m, slow - theirs.box_exit_m
+        near = live & ((x_hi >= -length_m) | (x_fast >= -length_m))
+        return bool(np.all(x_hi[near] <= x_slow[near] - spacing_m + 1e-9)
+                    or np.all(x_fast[near] <= x_lo[near] - spacing_m + 1e-9))
+    return True

@@ -1,0 +1,75 @@
+"""Keeping out of human drivers' way: the reach bounds without SUMO, and AIM and the safety filter with
+human drivers in SUMO (sigma 0 where a test needs a deterministic driver)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aim.humans import NEVER, behind_leader, earliest_steps
+from aim.safety import FilterConfig
+from experiments.registry import make_controller
+from experiments.simulate import SimulateJob, simulate
+from sumo_bridge.env import EnvConfig, IntersectionEnv
+from sumo_bridge.episode import run_episode
+from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
+from sumo_bridge.types import DRIVING
+
+
+def test_earliest_steps_follow_full_acceleration_up_to_v_max():
+    xs = np.array([0.0, 0.5, 10.0, 60.0])
+    steps = earliest_steps(0.0, 10.0, 7, xs, 1.5, 0.1, 13.89)
+    s, v, k, want = 0.0, 10.0, 0, []
+    for x in xs:
+        while s < x:
+            v, k = min(v + 0.15, 13.89), k + 1
+            s += v * 0.1
+        want.append(7 + k)
+    assert steps.tolist() == want
+
+
+def test_behind_a_vehicle_that_will_not_go_on_the_box_is_out_of_reach():
+    xs = np.array([80.0, 92.0, 95.0])
+    own = np.array([10, 20, 22])
+    stays = behind_leader(own, xs, 92.0, 5.0, lambda ys: np.where(ys > 91.5, NEVER, 0), 0.1, 13.89)
+    assert stays.tolist() == [10, NEVER, NEVER]
+    goes = behind_leader(own, xs, 92.0, 5.0, lambda ys: np.full(len(ys), 30), 0.1, 13.89)
+    assert goes[0] == 30 and goes[1] == 30 and goes[2] == 30 + int(3.0 / 1.389)
+
+
+def _crossing(human_entry_s: float) -> Scenario:
+    """A commanded vehicle from the minor road and a human driver on the major road across its path."""
+    return Scenario("four_way", (VehicleSpec(0.0, "N", "S", 10.0),
+                                 VehicleSpec(human_entry_s, "W", "E", 10.0, human=True)))
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("controller", ["aim", "uncoordinated+filter", "aim+filter"])
+def test_a_commanded_vehicle_waits_for_a_human_crossing_its_path_and_only_then(controller):
+    env, name = IntersectionEnv(EnvConfig()), controller
+    soon = run_episode(env, make_controller(name), _crossing(0.5))
+    later = run_episode(env, make_controller(name), _crossing(12.0))
+    for rec in (soon, later):
+        assert not rec.metrics["collision"] and not rec.metrics["stuck"]
+    box = env.vehicle_routes[0].box_entry_m
+
+    def entered_box_s(rec, i):
+        return next(o.time_s for o in rec.observations if o.status_codes[i] == DRIVING and o.route_pos[i] >= box)
+
+    def slowest_before_box(rec):
+        return min(o.speed[0] for o in rec.observations if o.status_codes[0] == DRIVING and o.route_pos[0] < box)
+
+    # the human is due at the crossing first: the commanded vehicle slows and enters after it
+    assert entered_box_s(soon, 0) > entered_box_s(soon, 1) and slowest_before_box(soon) < 5.0
+    # the human is far behind: the commanded vehicle crosses at speed, before it
+    assert entered_box_s(later, 0) < 12.0 and slowest_before_box(later) >= 10.0 - 1e-6
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("controller", ["aim", "aim+filter", "random+filter"])
+def test_coordinators_keep_out_of_human_drivers_way(controller):
+    job = SimulateJob(controller=controller, scenarios=12, seed=3, batch=12,
+                      scenario=ScenarioConfig(human_share=0.5, human_sigma=0.5),
+                      filter=FilterConfig(check_invariant=True))
+    episodes, _ = simulate(job, workers=1, progress=False)
+    assert episodes.humans.sum() > 15
+    assert not episodes.collision.any() and not episodes.stuck.any()
