@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from aim.kinematics import brake_positions, go_positions, go_speeds, padded
 from aim.tiles import RouteCoverage
 from sumo_bridge.routes import RoutePath
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation
@@ -28,17 +29,13 @@ Earliest = Callable[[int, np.ndarray], np.ndarray]
 def earliest_steps(s_m: float, v_mps: float, start_step: int, xs_m: np.ndarray, accel_mps2: float,
                    dt_s: float, v_max_mps: float) -> np.ndarray:
     """For each route position in `xs_m`, the earliest step at which a front at `s_m` with speed `v_mps`
-    at `start_step` can be there, accelerating at `accel_mps2` up to v_max (the simulator's update:
-    position += next speed x dt)."""
+    at `start_step` can be there, accelerating at `accel_mps2` up to v_max."""
     xs_m = np.asarray(xs_m, dtype=float)
     if not len(xs_m):
         return np.zeros(0, dtype=np.int64)
-    end, s, v, track = float(xs_m.max()), s_m, v_mps, [s_m]
-    while s < end:
-        v = min(v + accel_mps2 * dt_s, v_max_mps)
-        s += v * dt_s
-        track.append(s)
-    return start_step + np.searchsorted(np.array(track), xs_m, side="left").astype(np.int64)
+    track = np.concatenate(([s_m], go_positions(s_m, v_mps, accel_mps2, dt_s, v_max_mps, 0.0, float(xs_m.max()),
+                                                compound=True)))
+    return start_step + np.searchsorted(track, xs_m, side="left").astype(np.int64)
 
 
 def behind_leader(own_steps: np.ndarray, xs_m: np.ndarray, box_entry_m: float, length_m: float,
@@ -136,8 +133,12 @@ class Humans:
 
     def block(self, i: int, automated: Earliest) -> np.ndarray:
         """Per tile, the first step any human not behind i on its arm may hold it."""
-        firsts = [self.first(h, automated) for h in self.live() if i not in self.ahead(h)]
-        return np.minimum.reduce(firsts) if firsts else np.full(self.n_tiles, NEVER, dtype=np.int64)
+        key = ("block", i)
+        if key not in self._cache:
+            firsts = [self.first(h, automated) for h in self.live() if i not in self.ahead(h)]
+            self._cache[key] = (np.minimum.reduce(firsts) if firsts
+                                else np.full(self.n_tiles, NEVER, dtype=np.int64))
+        return self._cache[key]
 
     def behind(self, i: int) -> list[int]:
         """The humans behind i on its arm."""
@@ -161,10 +162,9 @@ class Humans:
         acceleration, and braking at its hardest and then standing."""
         ctx, obs = self.ctx, self.obs
         s, v, dt = obs.route_pos[h], obs.speed[h], ctx.dt_s
-        k = np.arange(1, n)
-        fast = s + dt * np.cumsum(np.minimum(v + k * self.accel_mps2 * dt, ctx.v_max_mps))
-        slow = s + dt * np.cumsum(np.maximum(v - k * self.decel_mps2 * dt, 0.0))
-        return np.concatenate(([s], fast)), np.concatenate(([s], slow))
+        fast = s + dt * np.cumsum(go_speeds(v, self.accel_mps2, dt, ctx.v_max_mps, 0.0, n - 1))
+        slow = np.concatenate(([s], brake_positions(s, v, self.decel_mps2, dt, 1.0)))
+        return np.concatenate(([s], fast)), padded(slow, n)[:n]
 
 
 def held_after(owner: np.ndarray, first: np.ndarray, followed: set[int]) -> bool:

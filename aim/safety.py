@@ -76,6 +76,8 @@ from aim.manager import ReservationTable, offer_grid, slow_choices, slow_profile
 from aim.tiles import network_coverage
 from sumo_bridge.errors import ConfigError
 from aim.humans import NEVER, Humans, held_after
+from aim.kinematics import (brake_positions, brake_spread_m, go_positions, go_spread_m, next_speed, padded,
+                            slow_edge, stop_distance_m)
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
 FILTER_SUFFIX = "+filter"
@@ -155,91 +157,6 @@ class InvariantError(AssertionError):
     """A state the filter let happen breaks its invariant (raised only with `check_invariant`)."""
 
 
-# ---- one vehicle's futures (positions at the next steps, pure numpy) -------------------------------------
-def next_speed(v: float, a: float, dt: float, v_max: float, u: float) -> float:
-    """The environment's executed speed: (v + a dt)(1 + u), clipped to [0, v_max]."""
-    w = (v + a * dt) * (1.0 + u)
-    return v_max if w > v_max else (0.0 if w < 0.0 else w)
-
-
-def stop_distance_m(v: float, b: float, dt: float, scale: float) -> float:
-    """Distance covered braking at b from speed v, every executed speed times `scale`."""
-    m = int(v / (b * dt) + 1e-9)
-    return scale * dt * (m * v - b * dt * m * (m + 1) / 2) if m > 0 else 0.0
-
-
-def brake_spread_m(v: float, b: float, dt: float, u: float) -> float:
-    """Standard deviation of where braking at b from v stops under noise uniform in [-u, u] on every
-    step (each step's deviation of the executed speed carries on to every later step): about
-    dt u b dt sqrt(sum_i i^4 / 3) over the m braking steps (2.8 m from 10 m/s at u = 0.02, as a
-    simulation of the draws gives)."""
-    m = int(v / (b * dt) + 1e-9)
-    if u <= 0 or m <= 0:
-        return 0.0
-    return dt * u * b * dt * math.sqrt(m * (m + 1) * (2 * m + 1) * (3 * m * m + 3 * m - 1) / 90.0)
-
-
-def go_spread_m(speeds_mps: np.ndarray, dt: float, u: float) -> np.ndarray:
-    """Standard deviation of the position after each step of a saturated plan moving on at nominal
-    `speeds_mps` under noise uniform in [-u, u] on every step: sqrt(u^2/3 sum_j v_j^2 (k - j + 1)^2) dt."""
-    j = np.arange(1, len(speeds_mps) + 1, dtype=float)
-    w = np.asarray(speeds_mps, dtype=float) ** 2
-    s0, s1, s2 = np.cumsum(w), np.cumsum(j * w), np.cumsum(j * j * w)
-    k1 = j + 1.0
-    return dt * u / math.sqrt(3.0) * np.sqrt(np.maximum(k1 * k1 * s0 - 2 * k1 * s1 + s2, 0.0))
-
-
-def brake_positions(s: float, v: float, b: float, dt: float, scale: float) -> np.ndarray:
-    """Positions after 1, 2, ... steps of braking at b until stopped (at least one entry)."""
-    k = np.arange(1, max(1, int(math.ceil(v / (b * dt) - 1e-9))) + 1)
-    return s + dt * np.cumsum(np.maximum(v - k * b * dt, 0.0) * scale)
-
-
-def go_speeds(v: float, a: float, dt: float, v_max: float, u: float, n: int) -> np.ndarray:
-    """Executed speeds after 1..n steps of accelerating at a, noise u on every step compounding
-    (v' = (v + a dt)(1 + u), clipped to v_max): the exact bound for u > 0, since the map is monotone."""
-    k = np.arange(1, n + 1)
-    if abs(u) < 1e-12:
-        return np.minimum(v + k * a * dt, v_max)
-    r = 1.0 + u
-    fixed = -r * a * dt / (r - 1.0)
-    return np.minimum(fixed + r ** k * (v - fixed), v_max)
-
-
-def go_positions(s: float, v: float, a: float, dt: float, v_max: float, u: float, end_m: float,
-                 compound: bool) -> np.ndarray:
-    """Positions after 1, 2, ... steps of accelerating at a up to v_max, until beyond `end_m`; the noise
-    compounds (`compound`, the fast edge) or scales each step's nominal speed by 1 + u."""
-    slowest = max(min(v + a * dt, v_max) * (1.0 - abs(u)) ** 2, 1e-3)
-    n = int(max(end_m - s, 0.0) / (slowest * dt)) + 2
-    n = min(n, int(max(v_max - v, 0.0) / (a * dt)) + 4 + int(max(end_m - s, 0.0) / (v_max * (1.0 - abs(u)) * dt)))
-    w = go_speeds(v, a, dt, v_max, u, n) if compound else np.minimum(go_speeds(v, a, dt, v_max, 0.0, n) * (1.0 + u), v_max)
-    p = s + dt * np.cumsum(w)
-    last = int(np.searchsorted(p, end_m, side="left"))
-    return p[:last + 1]
-
-
-def slow_edge(s: float, v: float, a: float, dt: float, v_max: float, u: float, clear_m: float,
-              end_m: float, pause_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A committed vehicle's least progress: from (s, v) accelerating at a (executed speeds times 1 - u)
-    until it has cleared the box's tiles at `clear_m`, then, after standing for `pause_steps`, holding
-    that speed to `end_m`. Positions from now (the first is s) and bounds on the nominal speeds they
-    move on at."""
-    n = int(math.ceil(max(v_max - v, 0.0) / (a * dt))) + int(max(clear_m - s, 0.0) / max(v * dt, 1e-3) + 1) + 2
-    n = min(n, int(math.sqrt(2 * max(clear_m - s, 0.0) / a) / dt) + 3) if v < a * dt else n
-    k = np.arange(1, n + 1)
-    w = np.minimum(v + k * a * dt, v_max)
-    p = s + dt * np.cumsum(w * (1.0 - u))
-    c = min(int(np.searchsorted(p, clear_m, side="left")), n - 1)
-    held = w[c]
-    rest = int(max(end_m - p[c], 0.0) / (held * (1.0 - u) * dt)) + 2
-    tail = p[c] + dt * held * (1.0 - u) * np.arange(1, rest + 1)
-    pos = np.concatenate(([s], p[:c + 1], np.full(pause_steps, p[c]), tail))
-    speed = np.concatenate(([v], w[:c + 1], np.full(pause_steps + rest, held)))
-    last = int(np.searchsorted(pos, end_m, side="left"))
-    return pos[:last + 1], speed[:last + 1]
-
-
 class Tube:
     """A committed vehicle's reserved positions: fast edge `hi` and slow edge `lo` at steps
     `start`, `start` + 1, ... (both run until the slow edge has left the route). `lo_speed[k]` bounds
@@ -253,8 +170,8 @@ class Tube:
         self.start = start
         self.offered = offered
         """One of the slow profiles, offered when accelerating was refused."""
-        self.hi = _padded(hi, n)
-        self.lo = _padded(lo, n)
+        self.hi = padded(hi, n)
+        self.lo = padded(lo, n)
         self.lo_speed = lo_speed
         self.end = start + n - 1
         self.hi_list, self.lo_list = self.hi.tolist(), self.lo.tolist()
@@ -822,8 +739,8 @@ class Supervisor:
         slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
         brake = np.concatenate(([s], brake_positions(s, v, a, dt, 1.0 - u)))
         n = max(len(slow), len(brake))
-        lo = np.maximum(_padded(slow, n), _padded(brake, n))
-        lo_speed = np.maximum(_padded(slow_speed, n), v)
+        lo = np.maximum(padded(slow, n), padded(brake, n))
+        lo_speed = np.maximum(padded(slow_speed, n), v)
         return Tube(step, hi, lo, lo_speed)
 
     def _slow_edge(self, s: float, v: float, clear_m: float, end_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -918,7 +835,7 @@ class Supervisor:
             return True
         brake = brake_positions(ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps, ctx.accel_limit_mps2,
                                 ctx.dt_s, 1.0)
-        reach = _padded(np.concatenate(([ctx.entry_pos_m], brake)), len(rest))[:len(rest)]
+        reach = padded(np.concatenate(([ctx.entry_pos_m], brake)), len(rest))[:len(rest)]
         return bool(np.all(rest - self.spacing_m >= reach - 1e-9))
 
     def _take(self, i: int, tube: Tube) -> bool:
@@ -1101,10 +1018,6 @@ def _max_speed_stopping_within(room_m: float, b: float, dt: float, scale: float)
         elif v1 / bd >= m + 1:
             best = max(best, (m + 1) * bd - 1e-9)
     return best
-
-
-def _padded(arr: np.ndarray, n: int) -> np.ndarray:
-    return np.concatenate([arr, np.full(n - len(arr), arr[-1])]) if len(arr) < n else arr
 
 
 def _smallest(ok, lo: float, hi: float, iters: int = 14) -> float | None:

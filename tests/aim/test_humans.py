@@ -9,7 +9,6 @@ from aim.humans import NEVER, behind_leader, earliest_steps
 from aim.safety import FilterConfig
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, simulate
-from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import run_episode
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
 from sumo_bridge.types import DRIVING
@@ -44,10 +43,10 @@ def _crossing(human_entry_s: float) -> Scenario:
 
 @pytest.mark.sumo
 @pytest.mark.parametrize("controller", ["aim", "uncoordinated+filter", "aim+filter"])
-def test_a_commanded_vehicle_waits_for_a_human_crossing_its_path_and_only_then(controller):
-    env, name = IntersectionEnv(EnvConfig()), controller
-    soon = run_episode(env, make_controller(name), _crossing(0.5))
-    later = run_episode(env, make_controller(name), _crossing(12.0))
+def test_a_commanded_vehicle_waits_for_a_human_crossing_its_path_and_only_then(controller, make_env):
+    env = make_env()
+    soon = run_episode(env, make_controller(controller), _crossing(0.5))
+    later = run_episode(env, make_controller(controller), _crossing(12.0))
     for rec in (soon, later):
         assert not rec.metrics["collision"] and not rec.metrics["stuck"]
     box = env.vehicle_routes[0].box_entry_m
