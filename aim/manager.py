@@ -221,6 +221,16 @@ class ReservationTable:
         self.ensure(int(steps.max(initial=0)))
         return bool(np.all(self.owner[steps, tiles] < 0))
 
+    def free_windows(self, tiles: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """For rows of per-tile windows (R, T) of steps first .. last: whether no cell of the row is held,
+        for all rows at once through running counts of the held cells of each tile."""
+        base, top = int(first.min()), int(last.max())
+        self.ensure(top)
+        held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
+                               np.cumsum(self.owner[base:top + 1, tiles] >= 0, axis=0)))
+        cols = np.arange(len(tiles))
+        return np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+
     def free_shifts(self, steps: np.ndarray, tiles: np.ndarray, shifts: np.ndarray) -> np.ndarray:
         """Which of `shifts` leave every cell (step + shift, tile) free."""
         self.ensure(int(steps.max(initial=0) + shifts.max(initial=0)))
@@ -231,8 +241,9 @@ class ReservationTable:
         self.owner[steps, tiles] = vehicle
 
 
-def tile_cells(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The (step, tile) cells a plan holds: each stretch's entry and exit time, widened by its tile's buffer."""
+def cell_windows(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The tiles a plan still crosses, and per tile the first and last step it holds it: the stretch's
+    entry and exit time, widened by the tile's buffer."""
     live = cover.s_out_m >= plan.pos_m[0]
     tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
     k = np.arange(len(plan.pos_m), dtype=float)
@@ -241,6 +252,12 @@ def tile_cells(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tu
     pad = buffer_steps[tiles]
     first = plan.start_step + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
     last = plan.start_step + np.ceil(k_out + pad).astype(np.int64)
+    return tiles, first, last
+
+
+def tile_cells(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (step, tile) cells a plan holds (`cell_windows`), one per step and tile."""
+    tiles, first, last = cell_windows(plan, cover, buffer_steps)
     counts = last - first + 1
     offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     return np.repeat(first, counts) + offsets, np.repeat(tiles, counts)
@@ -426,21 +443,37 @@ class AimController:
         route, ctx = self.ctx.routes[i], self.ctx
         pos, speed = obs.route_pos[i], obs.speed[i]
         v, s = play_forward(pos, speed, pos, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
-        granted = self._granted(i, Plan(step, v, s))
-        if granted is not None or pos >= route.box_entry_m:
-            return granted
+        fastest = Plan(step, v, s)
+        granted = self._granted(i, fastest)
+        if granted is not None or pos >= route.box_entry_m or not self._free_plans(i, [fastest], humans_only=True)[0]:
+            return granted  # (the last: a human may be in a tile before even the fastest plan has left it)
         hold, ramp_from = slow_choices(pos, speed, route.box_entry_m, self._offer_holds, self._offer_arrivals,
                                        ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
         for first in range(0, len(hold), _OFFER_CHUNK):
             rows = slice(first, first + _OFFER_CHUNK)
             v, s = slow_profiles(pos, speed, hold[rows], ramp_from[rows], route.length_m, ctx.dt_s, ctx.v_max_mps,
                                  ctx.accel_limit_mps2)
-            for row in range(len(v)):
-                last = int(np.searchsorted(s[row], route.length_m, side="right")) + 1
-                granted = self._granted(i, Plan(step, v[row, :last], s[row, :last]))
+            plans = [Plan(step, v[row, :last], s[row, :last]) for row in range(len(v))
+                     for last in [int(np.searchsorted(s[row], route.length_m, side="right")) + 1]]
+            for row in np.flatnonzero(self._free_plans(i, plans)):
+                granted = self._granted(i, plans[row])
                 if granted is not None:
                     return granted
         return self._stop_and_go(i, pos, speed, step)
+
+    def _free_plans(self, i: int, plans: list[Plan], humans_only: bool = False) -> np.ndarray:
+        """Which plans (all from i's state now) hold no reserved cell (unless `humans_only`) and none a
+        human driver may reach first: the first tests of `_granted`, for several plans at once. No plan
+        leaves a tile earlier than the fastest, so where a human may be before that, every plan is refused."""
+        windows = [cell_windows(p, self.cover[i], self.buffer_steps) for p in plans]
+        tiles = windows[0][0]  # the same for plans from the same position
+        if not len(tiles):
+            return np.ones(len(plans), dtype=bool)
+        first, last = np.array([w[1] for w in windows]), np.array([w[2] for w in windows])
+        free = np.ones(len(plans), dtype=bool) if humans_only else self.table.free_windows(tiles, first, last)
+        if self.humans:
+            free &= np.all(last < self.humans.block(i, self._earliest({}))[tiles], axis=1)
+        return free
 
     def _stop_and_go(self, i: int, pos: float, speed: float, step: int) -> tuple[Plan, tuple] | None:
         """Stop before the line and leave it at the earliest time whose cells are free and that keeps
@@ -527,6 +560,7 @@ class AimReplanController(AimController):
 
     name = "aim-replan"
     labels_any_state = True
+    human_drivers = False
 
     def reset(self, context: EpisodeContext) -> None:
         if context.scenario.has_humans:

@@ -9,6 +9,7 @@ import numpy as np
 
 from aim.schedule import (Kinematics, Schedule, ScheduleConfig, VehicleModel, build_problem, conflict_stretches,
                           fast_profile_time, lowest_hold_speed, solve, vehicle_model)
+from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, EpisodeContext, Observation
 
 
@@ -80,6 +81,8 @@ class OptimalController:
     continuous = False
     junction_type = "priority"
     reference = True
+    human_drivers = False
+    """Its schedule commands every vehicle: a human driver would not keep to it."""
 
     def __init__(self, cfg: ScheduleConfig = ScheduleConfig()) -> None:
         self.cfg = cfg
@@ -87,6 +90,8 @@ class OptimalController:
         self.schedule: Schedule | None = None
 
     def reset(self, context: EpisodeContext) -> None:
+        if context.scenario.has_humans:
+            raise ConfigError(f"controller '{self.name}' schedules every vehicle: it cannot run with human drivers")
         self.ctx = context
         k = Kinematics(context.dt_s, context.v_max_mps, context.accel_limit_mps2, context.vehicle_length_m,
                        context.vehicle_width_m)

@@ -49,7 +49,7 @@ class RecomputedDT(BatchedDT):
             rows.append(h)
         n = min(k, max(len(h["states"]) for h in rows))
         b = len(rows)
-        returns, states = torch.zeros(b, n, 1), torch.zeros(b, n, m.cfg.state_dim)
+        returns, states = torch.zeros(b, n, 1), torch.zeros(b, n, m.cfg.input_dim)
         actions, timesteps = torch.zeros(b, n, m.cfg.n_slots), torch.zeros(b, n, dtype=torch.long)
         last = []
         for row, h in enumerate(rows):
@@ -107,12 +107,12 @@ class FusedStepDT(BatchedDT):
     def _inputs(self, observations, hist):
         if any(len(o.status_codes) != self.model.cfg.n_slots for o in observations):
             return super()._inputs(observations, hist)
-        from dt.model import state_features
+        from dt.model import state_features, with_humans
 
         feats = state_features(torch.from_numpy(np.stack([o.state for o in observations])),
                                torch.from_numpy(np.stack([o.status for o in observations])),
                                torch.from_numpy(np.stack([o.route_pos_m for o in observations])))
-        return self.norm.states(feats).float()
+        return with_humans(self.norm.states(feats).float(), torch.tensor([o.human for o in observations]))
 
 
 def fresh_model(config: str, folder: Path) -> Path:

@@ -25,7 +25,7 @@ from experiments.config import load_experiment
 def make_reference(cfg):
     from transformers import DecisionTransformerConfig, DecisionTransformerModel
 
-    ref = DecisionTransformerConfig(state_dim=cfg.state_dim, act_dim=cfg.n_slots, hidden_size=cfg.n_embd,
+    ref = DecisionTransformerConfig(state_dim=cfg.input_dim, act_dim=cfg.n_slots, hidden_size=cfg.n_embd,
                                     n_layer=cfg.n_layer, n_head=cfg.n_head, n_inner=4 * cfg.n_embd,
                                     max_ep_len=cfg.max_ep_len, n_positions=3 * cfg.context_k,
                                     resid_pdrop=cfg.dropout, embd_pdrop=cfg.dropout, attn_pdrop=cfg.dropout,
@@ -37,7 +37,7 @@ def batches(cfg, batch: int, count: int, seed: int = 0, steps: int | None = None
     """`count` batches of random inputs of `steps` time steps (default: the context K)."""
     g = torch.Generator().manual_seed(seed)
     k = steps or cfg.context_k
-    return [(torch.randn(batch, k, 1, generator=g), torch.randn(batch, k, cfg.state_dim, generator=g),
+    return [(torch.randn(batch, k, 1, generator=g), torch.randn(batch, k, cfg.input_dim, generator=g),
              torch.tanh(torch.randn(batch, k, cfg.n_slots, generator=g)), torch.randint(0, 500, (batch, k), generator=g))
             for _ in range(count)]
 

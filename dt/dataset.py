@@ -13,6 +13,7 @@ Layout of a dataset folder:
         episodes.npy         (E,)      structured: offset, length, collision, source, seed, index, return
         final_states.npy     (E, n, 6) float32   per episode: the state after its last action
         final_status.npy     (E, n)    int8      and the status then (format 3 on)
+        humans.npy           (E, n)    uint8     per episode: 1 where the slot's vehicle is human-driven (format 4 on)
         checksum             sha256 of the files above, in this order
 
 T counts the steps of every episode of the shard end to end; episode e is rows
@@ -35,16 +36,18 @@ import numpy as np
 from sumo_bridge.errors import SimulationError
 from sumo_bridge.types import stacked_states
 
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (2, 3)
-"""Format 2 lacks the final observations; everything else reads it as before."""
-ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes", "final_states", "final_status")
+FORMAT_VERSION = 4
+READABLE_VERSIONS = (2, 3, 4)
+"""Format 2 lacks the final observations, 3 the human flags (read as none human); everything else
+reads them as before."""
+ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes", "final_states", "final_status",
+          "humans")
 STEP_ARRAYS = ARRAYS[:6]
 """The arrays with one row per step (the others: one per episode)."""
 
 
 def arrays_of(version: int) -> tuple[str, ...]:
-    return ARRAYS if version >= 3 else ARRAYS[:7]
+    return ARRAYS if version >= 4 else ARRAYS[:9] if version == 3 else ARRAYS[:7]
 EXPERT_SOURCE, COLLISION_SOURCE, ROLLOUT_SOURCE = "aim", "uncoordinated", "rollout"
 """The format's names of its episode sources: the expert's (collision-free) episodes, the collision
 episodes, and DAgger's labelled rollouts, whatever controllers made them."""
@@ -72,12 +75,16 @@ class ShardData:
     episodes: np.ndarray
     final_states: np.ndarray
     final_status: np.ndarray
+    humans: np.ndarray
 
 
-def final_arrays(observations: list) -> tuple[np.ndarray, np.ndarray]:
-    """(E, n, 6) states and (E, n) status of each episode's last observation, for a shard."""
+
+def final_arrays(observations: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(E, n, 6) states, (E, n) status and (E, n) human flags of each episode's last observation, for
+    a shard."""
     return (stacked_states(observations).astype(np.float32),
-            np.array([o.status_codes for o in observations], dtype=np.int8))
+            np.array([o.status_codes for o in observations], dtype=np.int8),
+            np.array([o.human for o in observations], dtype=np.uint8))
 
 
 def checksum_files(folder: Path, names: tuple[str, ...] = ARRAYS) -> str:
@@ -189,27 +196,35 @@ class Dataset:
                                f"the manifest says {entry['episodes']}")
         return arrays
 
-    def _locate(self, i: int) -> tuple[dict[str, np.ndarray], np.void]:
+    def _locate(self, i: int) -> tuple[dict[str, np.ndarray], int]:
+        """The shard that holds episode i, and its row there."""
         if not 0 <= i < self.n_episodes:
             raise IndexError(f"episode {i} out of range 0..{self.n_episodes - 1}")
         k = self._shard_of(i)
-        shard = self.shards[k]
-        return shard, shard["episodes"][i - self._first[k]]
+        return self.shards[k], i - int(self._first[k])
 
     def _shard_of(self, i: int) -> int:
         return int(np.searchsorted(self._first, i, side="right") - 1)
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
-        """Arrays of episode i (copies), plus its index row under 'meta' and, from format 3, the state
-        and status after its last action under 'final_state' and 'final_status'."""
-        shard, meta = self._locate(i)
+        """Arrays of episode i (copies), plus its index row under 'meta', its human flags (n,) under
+        'humans' (none before format 4) and, from format 3, the state and status after its last action
+        under 'final_state' and 'final_status'."""
+        shard, row = self._locate(i)
+        meta = shard["episodes"][row]
         lo, hi = int(meta["offset"]), int(meta["offset"]) + int(meta["length"])
         out = {name: np.array(shard[name][lo:hi]) for name in STEP_ARRAYS}
         out["meta"] = meta
+        out["humans"] = self._humans(shard, row)
         if "final_states" in shard:
-            row = i - int(self._first[self._shard_of(i)])
             out["final_state"], out["final_status"] = np.array(shard["final_states"][row]), np.array(shard["final_status"][row])
         return out
+
+    @staticmethod
+    def _humans(shard: dict[str, np.ndarray], row: int) -> np.ndarray:
+        if "humans" in shard:
+            return np.array(shard["humans"][row], dtype=np.uint8)
+        return np.zeros(shard["states"].shape[1], dtype=np.uint8)
 
     def lengths(self) -> np.ndarray:
         """(n_episodes,) steps of every episode."""
@@ -219,8 +234,9 @@ class Dataset:
         """`batch` random windows of `k` consecutive steps, episodes drawn in proportion to their length.
 
         A window that starts less than k steps from its episode's end is padded at the end; `mask` is 1 on
-        real steps. Returns-to-go are computed within the episode: rtg[t] = sum of rewards from t on, or
-        for a rollout the return it started from less the rewards before t (what the model was given).
+        real steps, `humans` 1 where a slot's vehicle is human-driven. Returns-to-go are computed within
+        the episode: rtg[t] = sum of rewards from t on, or for a rollout the return it started from less
+        the rewards before t (what the model was given).
         """
         eps = rng.choice(self.n_episodes, size=batch, p=self._window_p)
         n_slots, n_feat = self.shards[0]["states"].shape[1:]
@@ -229,9 +245,11 @@ class Dataset:
                "route_pos": np.zeros((batch, k, n_slots), np.float32),
                "actions": np.zeros((batch, k, n_slots), np.float32),
                "rtg": np.zeros((batch, k), np.float32), "timesteps": np.zeros((batch, k), np.int32),
-               "mask": np.zeros((batch, k), np.float32)}
+               "mask": np.zeros((batch, k), np.float32), "humans": np.zeros((batch, k, n_slots), np.uint8)}
         for b, i in enumerate(eps):
-            shard, meta = self._locate(int(i))
+            shard, row = self._locate(int(i))
+            meta = shard["episodes"][row]
+            out["humans"][b] = self._humans(shard, row)
             length, offset = int(meta["length"]), int(meta["offset"])
             start = int(rng.integers(0, length))
             stop = min(start + k, length)

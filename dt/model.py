@@ -26,7 +26,10 @@ from torch import nn
 from sumo_bridge.errors import ConfigError
 
 FEATURES_PER_SLOT = 10
-"""The paper's 6 state values, the route position, and a one-hot status (waiting, driving, left)."""
+"""The paper's 6 state values, the route position, and a one-hot status (waiting, driving, left),
+normalised. A model's state input is these for every slot, then one human flag per slot (`with_humans`)."""
+HUMAN_WEIGHTS = ("human.weight",)
+"""The weights that read the human flags (`HumanFlags`)."""
 NO_STEP = -(1 << 30)
 """Step index of an empty key/value cache entry: outside every window."""
 
@@ -94,7 +97,13 @@ class DTConfig:
 
     @property
     def state_dim(self) -> int:
+        """Normalised features of a state (the normaliser's width)."""
         return self.n_slots * FEATURES_PER_SLOT
+
+    @property
+    def input_dim(self) -> int:
+        """A state as the model reads it: the features, then a human flag per slot (`with_humans`)."""
+        return self.state_dim + self.n_slots
 
 
 DROPOUT_BITS = 15
@@ -177,6 +186,20 @@ class SelfAttention(nn.Module):
         return self.proj(y.view(b, self.n_head, t, -1).transpose(1, 2).reshape(b, t, c))
 
 
+class HumanFlags(nn.Module):
+    """A linear map of the human flags, without bias, that starts at zero and draws no random numbers.
+    Registered after every other part of a model, it changes neither their initial weights nor their
+    order in the optimiser; on data without human drivers it gets no gradient and stays zero, so such a
+    model is the one without flags, and a model saved before them loads with zeros (`dt.train.load_weights`)."""
+
+    def __init__(self, n_in: int, n_out: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(n_out, n_in))
+
+    def forward(self, flags: torch.Tensor) -> torch.Tensor:
+        return F.linear(flags, self.weight)
+
+
 class Block(nn.Module):
     """Pre-LayerNorm transformer block, as in GPT-2."""
 
@@ -223,6 +246,7 @@ class DecisionTransformer(nn.Module):
             self.embed_state = nn.Linear(cfg.state_dim, d)
             self.predict_action = nn.Linear(d, cfg.action_horizon * cfg.n_slots)
         self.apply(self._init_weights)
+        self.human = HumanFlags(1, cfg.vehicle_embd) if cfg.state_encoder == "vehicles" else HumanFlags(cfg.n_slots, d)
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -235,12 +259,14 @@ class DecisionTransformer(nn.Module):
         return self.embed_timestep(timesteps.clamp(0, self.cfg.max_ep_len - 1))
 
     def _encode_states(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(..., state_dim) -> state token embeddings (..., C) and, with the vehicle encoder, every
-        slot's encoding (..., n_slots, vehicle_embd)."""
+        """(..., input_dim) -> state token embeddings (..., C) and, with the vehicle encoder,
+        every slot's encoding (..., n_slots, vehicle_embd)."""
+        features, humans = split_humans(states, self.cfg.n_slots)
         if self.cfg.state_encoder == "flat":
-            return self.embed_state(states), None
+            return self.embed_state(features) + self.human(humans), None
         lead, n = states.shape[:-1], self.cfg.n_slots
-        v = self.embed_vehicle(states.reshape(-1, n, FEATURES_PER_SLOT))  # (N, n_slots, dv)
+        v = (self.embed_vehicle(features.reshape(-1, n, FEATURES_PER_SLOT))
+             + self.human(humans.reshape(-1, n, 1)))  # (N, n_slots, dv)
         every = torch.ones(n, n, dtype=torch.bool, device=states.device)  # slots attend to each other
         for block in self.vehicle_blocks:
             v = block(v, every)
@@ -260,7 +286,7 @@ class DecisionTransformer(nn.Module):
 
     def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
                 timesteps: torch.Tensor, chunk: bool = False) -> torch.Tensor:
-        """returns (B, L, 1), states (B, L, state_dim), actions (B, L, n_slots), timesteps (B, L) ->
+        """returns (B, L, 1), states (B, L, input_dim), actions (B, L, n_slots), timesteps (B, L) ->
         predicted actions (B, L, n_slots): entry t is read from the token of state t, so it sees
         returns and states of steps t-K+1 .. t and actions of steps t-K+1 .. t-1. With `chunk`, every
         entry is the predicted chunk of steps t .. t+H-1: (B, L, action_horizon, n_slots)."""
@@ -282,7 +308,7 @@ class DecisionTransformer(nn.Module):
         """One rollout step for the episodes in cache rows `rows`: feed the previous action (a_{t-1},
         ignored where t == 0), the return-to-go R_t and the state s_t; returns the action a_t (b, n_slots),
         or with `chunk` the predicted chunk (b, action_horizon, n_slots).
-        returns (b, 1), states (b, state_dim), prev_actions (b, n_slots), t (b,) long."""
+        returns (b, 1), states (b, input_dim), prev_actions (b, n_slots), t (b,) long."""
         x, vehicles, mask, pos, every_row = self.step_tokens(cache, rows, returns, states, prev_actions, t)
         last = len(self.blocks) - 1
         for i, (block, keys_t, values) in enumerate(zip(self.blocks, cache.keys, cache.values)):
@@ -369,9 +395,8 @@ class BCConfig:
     action_horizon = 1
     ensemble_age_weight = 0.0
 
-    @property
-    def state_dim(self) -> int:
-        return self.n_slots * FEATURES_PER_SLOT
+    state_dim = DTConfig.state_dim
+    input_dim = DTConfig.input_dim
 
 
 class BehaviourCloning(nn.Module):
@@ -383,24 +408,30 @@ class BehaviourCloning(nn.Module):
         for a, b in zip(width[:-1], width[1:]):
             layers += [nn.Linear(a, b), nn.GELU(), nn.Dropout(cfg.dropout)]
         self.net = nn.Sequential(*layers, nn.Linear(width[-1], cfg.n_slots))
+        self.human = HumanFlags(cfg.history_steps * cfg.n_slots, width[1])
+        """The human flags' share of the first layer."""
 
-    def _act(self, history: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(history.flatten(-2))) * self.cfg.accel_limit_mps2
+    def _act(self, features: torch.Tensor, humans: torch.Tensor) -> torch.Tensor:
+        """Histories (..., history_steps, state_dim) and their flags (..., history_steps, n_slots) ->
+        accelerations (..., n_slots)."""
+        first = self.net[0](features.flatten(-2)) + self.human(humans.flatten(-2))
+        return torch.tanh(self.net[1:](first)) * self.cfg.accel_limit_mps2
 
     def forward(self, returns: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
                 timesteps: torch.Tensor, chunk: bool = False) -> torch.Tensor:
         """As `DecisionTransformer.forward`; entry t sees the states of steps t-H+1 .. t of the window
         (zeros before it) and nothing else."""
         h = self.cfg.history_steps
-        padded = F.pad(states, (0, 0, h - 1, 0))  # (B, L + h - 1, S)
-        out = self._act(padded.unfold(1, h, 1).transpose(-1, -2))  # windows (B, L, h, S) -> (B, L, n_slots)
+        # windows (B, L, h, .) of the features and of the flags, each padded (B, L + h - 1, .) first
+        out = self._act(*(F.pad(z, (0, 0, h - 1, 0)).unfold(1, h, 1).transpose(-1, -2)
+                          for z in split_humans(states, self.cfg.n_slots)))  # (B, L, n_slots)
         return out.unsqueeze(-2) if chunk else out
 
     def step(self, cache: StateCache, rows: torch.Tensor, returns: torch.Tensor, states: torch.Tensor,
              prev_actions: torch.Tensor, t: torch.Tensor, chunk: bool = False) -> torch.Tensor:
         """One rollout step: the new states join their rows' histories, the oldest drops out."""
         cache.states[rows] = torch.cat([cache.states[rows, 1:], states[:, None]], dim=1)
-        out = self._act(cache.states[rows])
+        out = self._act(*split_humans(cache.states[rows], self.cfg.n_slots))
         return out.unsqueeze(-2) if chunk else out
 
     def new_cache(self, rows: int) -> StateCache:
@@ -415,7 +446,7 @@ class StateCache:
 
     def __init__(self, cfg: BCConfig, slots: int) -> None:
         self.rows = slots
-        self.states = torch.zeros(slots, cfg.history_steps, cfg.state_dim)
+        self.states = torch.zeros(slots, cfg.history_steps, cfg.input_dim)
 
     def clear(self, row: int) -> None:
         self.states[row] = 0.0
@@ -447,3 +478,14 @@ def state_features(states: torch.Tensor, status: torch.Tensor, route_pos_m: torc
     pos = torch.as_tensor(route_pos_m, dtype=torch.float32).unsqueeze(-1)
     x = torch.cat([torch.as_tensor(states, dtype=torch.float32), pos, onehot], dim=-1)
     return x.flatten(-2)
+
+
+def with_humans(states: torch.Tensor, humans: torch.Tensor) -> torch.Tensor:
+    """Normalised features (..., state_dim) and per-slot human flags (..., n_slots) -> the model's state
+    input (..., input_dim); the flags are 0 or 1, not normalised."""
+    return torch.cat([states, torch.as_tensor(humans, device=states.device).to(states.dtype)], dim=-1)
+
+
+def split_humans(states: torch.Tensor, n_slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of `with_humans`."""
+    return states[..., :-n_slots], states[..., -n_slots:]

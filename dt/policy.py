@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import BC_KIND, DT_KIND, state_features
+from dt.model import BC_KIND, DT_KIND, state_features, with_humans
 from dt.train import load_model, model_folder
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation, stacked_states
@@ -81,18 +81,19 @@ class BatchedDT:
             self.cache.take(old)
 
     def _inputs(self, observations: list[Observation], hist: list[dict]) -> torch.Tensor:
-        """Normalised model inputs (b, state_dim). Slot k shows vehicle h["vehicles"][k]; a slot without
-        one (a scenario with fewer vehicles than slots, or a free slot in continuous flow) shows a
-        vehicle that has left (zeros, status 'left')."""
+        """Model inputs (b, input_dim): normalised features, then human flags. Slot k shows vehicle
+        h["vehicles"][k]; a slot without one (a scenario with fewer vehicles than slots, or a free slot
+        in continuous flow) shows a vehicle that has left (zeros, status 'left', not human)."""
         b, n_slots = len(observations), self.model.cfg.n_slots
         if all(len(o.status_codes) == n_slots for o in observations):  # one vehicle per slot
             feats = state_features(torch.from_numpy(stacked_states(observations)),
                                    torch.tensor([o.status_codes for o in observations]),
                                    torch.tensor([o.route_pos for o in observations], dtype=torch.float64))
-            return self.norm.states(feats).float()
+            return with_humans(self.norm.states(feats).float(), torch.tensor([o.human for o in observations]))
         states = np.zeros((b, n_slots, 6))
         status = np.full((b, n_slots), LEFT, dtype=np.int8)
         route_pos = np.zeros((b, n_slots))
+        humans = np.zeros((b, n_slots))
         for row, (o, h) in enumerate(zip(observations, hist)):
             if len(o.status_codes) > n_slots:
                 before = list(h["vehicles"])
@@ -104,8 +105,9 @@ class BatchedDT:
             used = np.flatnonzero(which >= 0)
             idx = which[used]
             states[row, used], status[row, used], route_pos[row, used] = o.state[idx], o.status[idx], o.route_pos_m[idx]
+            humans[row, used] = np.asarray(o.human)[idx]
         feats = state_features(torch.from_numpy(states), torch.from_numpy(status), torch.from_numpy(route_pos))
-        return self.norm.states(feats).float()
+        return with_humans(self.norm.states(feats).float(), torch.from_numpy(humans))
 
     def _ensemble(self, rows: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
         planned, weight, action = _ensemble_rows(self.planned[rows], self.planned_weight[rows], chunk,

@@ -23,7 +23,8 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from dt.dataset import Dataset
-from dt.model import DT_KIND, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features
+from dt.model import (DT_KIND, HUMAN_WEIGHTS, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features,
+                      with_humans)
 from sumo_bridge.errors import ConfigError, SimulationError
 
 
@@ -147,13 +148,14 @@ def features(arrays: dict) -> torch.Tensor:
 
 def batch_tensors(batch: dict, norm: Normaliser, device: torch.device,
                   change_weight: float = 1.0) -> tuple[torch.Tensor, ...]:
-    """Model inputs and the loss weights of a batch of windows: 0 for padding and slots not driving,
-    `change_weight` where the action changes from the step before (within the window), else 1."""
-    states = norm.states(features(batch)).to(device)
+    """Model inputs and the loss weights of a batch of windows: 0 for padding, for slots not driving and
+    for human drivers (their recorded command moved nothing), `change_weight` where the action changes
+    from the step before (within the window), else 1."""
+    states = with_humans(norm.states(features(batch)), torch.from_numpy(batch["humans"])).to(device)
     returns = torch.from_numpy(batch["rtg"]).unsqueeze(-1).to(device) / norm.return_scale
     actions = torch.from_numpy(batch["actions"]).to(device)
     timesteps = torch.from_numpy(batch["timesteps"]).long().to(device)
-    driving = torch.from_numpy(batch["status"] == 1).to(torch.float32)
+    driving = torch.from_numpy((batch["status"] == 1) & (batch["humans"] == 0)).to(torch.float32)
     mask = driving * torch.from_numpy(batch["mask"]).unsqueeze(-1)
     if change_weight != 1.0:
         changed = torch.zeros_like(mask, dtype=torch.bool)
@@ -201,7 +203,10 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]
     for name, value in meta["scalars"].items():
         pid, key = name.split(".", 1)
         state.setdefault(int(pid), {})[key] = value
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    groups = meta["param_groups"]
+    for saved, now in zip(groups, opt.state_dict()["param_groups"]):  # a checkpoint from before the human
+        saved["params"] = saved["params"] + now["params"][len(saved["params"]):]  # weights: they come last
+    opt.load_state_dict({"state": state, "param_groups": groups})
 
 
 def save_checkpoint(folder: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, sched, info: dict,
@@ -271,12 +276,21 @@ def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[to
     try:
         info = json.loads(info_file.read_text())
         model = build_model(MODEL_KINDS[info.get("kind", DT_KIND)][0](**info["model"]))
-        model.load_state_dict(load_file(folder / "model.safetensors"))
+        load_weights(model, load_file(folder / "model.safetensors"))
         norm = Normaliser.from_json(info["normaliser"])
     except (OSError, ValueError, KeyError, TypeError, AttributeError, RuntimeError, ConfigError,
             SafetensorError) as exc:
         raise SimulationError(f"model at {folder} cannot be loaded: {_first_line(exc)}") from exc
     return model.to(device).eval(), norm, info
+
+
+def load_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor]) -> None:
+    """Load saved weights strictly, except that a model saved before the human flags keeps their zeros
+    (`dt.model.HumanFlags`)."""
+    missing, unexpected = model.load_state_dict(weights, strict=False)
+    missing = [k for k in missing if k not in HUMAN_WEIGHTS]
+    if missing or unexpected:
+        raise RuntimeError(f"weights do not fit the model: missing {missing}, unexpected {unexpected}")
 
 
 def _first_line(exc: BaseException) -> str:
@@ -362,9 +376,19 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, 
     loss = masked_mse(pred.float(), chunks(actions, h), chunks(mask, h))
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    drop_unused(model.human)
     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
     opt.step()
     return loss.item()
+
+
+def drop_unused(part: torch.nn.Module) -> None:
+    """A batch without human drivers leaves the flag weights untouched: their zero gradient is dropped, so
+    neither the clipping norm nor the optimiser sees them (a model trained on automated traffic alone
+    is then, to the bit, the one trained without the flags)."""
+    for p in part.parameters():
+        if p.grad is not None and not p.grad.any():
+            p.grad = None
 
 
 def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainConfig, seed: int,
@@ -405,7 +429,7 @@ def _resume(ck: Path, out: Path, model, opt, sched, rng, resolved_config: dict, 
     _check_longer(out, info, resolved_config)
     if info["dataset_checksums"] != [s["checksum"] for s in data.manifest["shards"]]:
         raise ConfigError(f"{out} was trained on a different dataset; choose another --out or remove it")
-    model.load_state_dict(load_file(ck / "model.safetensors"))
+    load_weights(model, load_file(ck / "model.safetensors"))
     tensors = load_file(ck / "optimizer.safetensors")
     torch.set_rng_state(tensors.pop("torch_rng"))
     meta = json.loads((ck / "training.json").read_text())

@@ -107,6 +107,10 @@ class EvaluateConfig:
     busy on 2 cores)."""
     target_return: float = 0.0
     """Initial return-to-go of the Decision Transformer; 0: the mean return of its training episodes."""
+    human_shares: tuple[float, ...] = (0.0, 0.2, 0.5, 1.0)
+    """Table VI: its rows, the probability that a vehicle is human-driven (on the test scenarios)."""
+    human_sigma: float = 0.5
+    """Table VI: the human drivers' imperfection (SUMO's sigma; 0.5 is SUMO's default)."""
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.tables) - set(TABLES))
@@ -128,6 +132,10 @@ class EvaluateConfig:
             raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
+        if not self.human_shares or any(not 0 <= p <= 1 for p in self.human_shares):
+            raise ConfigError(f"human_shares must be a non-empty list of values in [0, 1], got {list(self.human_shares)}")
+        if not 0 <= self.human_sigma <= 1:
+            raise ConfigError(f"human_sigma must be in [0, 1], got {self.human_sigma}")
         check_names(self.baselines, "baselines", lambda t: not t.needs_model, "a controller that needs no model")
         if not self.dt_controllers:
             raise ConfigError("dt_controllers must name at least one controller built from the trained model")

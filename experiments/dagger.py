@@ -153,8 +153,8 @@ def _concat(parts: list[ShardData]) -> ShardData:
     episodes = np.concatenate([p.episodes for p in parts])
     episodes["offset"] = np.concatenate([p.episodes["offset"] + o for p, o in zip(parts, offsets)])
     step_arrays = (np.concatenate([getattr(p, name) for p in parts]) for name in STEP_ARRAYS)
-    return ShardData(*step_arrays, episodes, np.concatenate([p.final_states for p in parts]),
-                     np.concatenate([p.final_status for p in parts]))
+    return ShardData(*step_arrays, episodes, *(np.concatenate([getattr(p, name) for p in parts])
+                                               for name in ("final_states", "final_status", "humans")))
 
 
 def collect(model_path: Path, round_: int, cfg: DaggerConfig, env: EnvConfig, scenario: ScenarioConfig,

@@ -35,18 +35,32 @@ def other_network(cfg: ExperimentConfig) -> str:
 def settings(cfg: ExperimentConfig) -> dict[str, dict]:
     """Named evaluation settings: keyword arguments of `job` beyond the controller."""
     n = cfg.scenario.n_vehicles
-    return {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise},
-            "continuous": {"flow": True}, f"{cfg.env.network}-3": {"vehicles": 3},
-            f"{other_network(cfg)}-{n}": {"network": other_network(cfg)}}
+    named = {"test": {}, "train": {"stream": "train"}, "noise": {"noise": cfg.evaluate.speed_noise},
+             "continuous": {"flow": True}, f"{cfg.env.network}-3": {"vehicles": 3},
+             f"{other_network(cfg)}-{n}": {"network": other_network(cfg)}}
+    for share in cfg.evaluate.human_shares:
+        named.setdefault(human_setting(cfg, share), {"humans": share})
+    return named
+
+
+def human_setting(cfg: ExperimentConfig, share: float) -> str:
+    """Table VI's setting of human share `share`: the test scenarios themselves where they are that mix."""
+    own = cfg.scenario
+    if share == own.human_share and (share == 0 or cfg.evaluate.human_sigma == own.human_sigma):
+        return "test"
+    return f"humans-{share:.2f}"
 
 
 def job(cfg: ExperimentConfig, controller: str, *, stream: str = "test", network: str | None = None,
         vehicles: int | None = None, noise: float = 0.0, model: Path | None = None,
-        trajectories: bool = False, flow: bool = False) -> SimulateJob:
-    """The simulation of `controller` in one setting, with the experiment's env, scenario, AIM and filter."""
+        trajectories: bool = False, flow: bool = False, humans: float | None = None) -> SimulateJob:
+    """The simulation of `controller` in one setting, with the experiment's env, scenario, AIM and filter;
+    `humans`: that share of human drivers, of evaluate.human_sigma."""
     ev = cfg.evaluate
     env = replace(cfg.env, network=network or cfg.env.network, speed_noise=noise)
     scenario = replace(cfg.scenario, n_vehicles=vehicles or cfg.scenario.n_vehicles)
+    if humans is not None:
+        scenario = replace(scenario, human_share=humans, human_sigma=ev.human_sigma)
     scenarios = ev.scenarios
     if flow:
         env = replace(env, max_in_area=ev.max_in_area, admit_until_s=ev.continuous_s,
@@ -88,6 +102,8 @@ def runs_in(controller: str, kw: dict, cfg: ExperimentConfig) -> bool:
     runs only the traffic it says it handles."""
     t = traits(controller)
     if "noise" in kw and not t.drives:
+        return False
+    if not t.human_drivers and kw.get("humans", cfg.scenario.human_share) > 0:
         return False
     return kw.get("vehicles", cfg.scenario.n_vehicles) <= t.max_vehicles and (t.continuous or not kw.get("flow"))
 

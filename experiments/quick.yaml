@@ -1,4 +1,5 @@
-# The main job: every table of the paper on a small budget, end to end on 2 cores, the DT alone and behind the safety filter.
+# The main job: every table of the paper on a small budget, end to end on 2 cores, the DT alone and behind the safety filter,
+# and Table VI, mixed traffic: the same model with 0, 0.2, 0.5 and all drivers human (it saw none in training).
 # Data: 4 AIM episodes per entry combination (4,096) plus 20 % collision episodes, a small model
 # (K=10, 2 layers, dim 64) per collision share, every table on 100 scenarios.
 env:

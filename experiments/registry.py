@@ -73,6 +73,9 @@ class Traits:
     """Its command is a function of the state alone, so it can label states it did not drive to (DAgger)."""
     reference: bool = False
     """Table II compares the trained model with it scenario by scenario."""
+    human_drivers: bool = True
+    """It runs traffic with human drivers in it (Table VI); one that plans for commanded vehicles alone
+    says False."""
     config_section: str | None = None
     """The experiment file's section its constructor takes (AIM: 'aim')."""
     model_kind: str | None = None

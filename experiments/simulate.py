@@ -79,6 +79,9 @@ class SimulateJob:
             has = f" (the model at {self.model_path} has {limit} vehicle slots)" if self.model_path else ""
             raise ConfigError(f"controller '{self.controller}' drives at most {limit} vehicles{has}, "
                               f"got {self.scenario.n_vehicles}")
+        if self.scenario.human_share > 0 and not traits(self.controller).human_drivers:
+            raise ConfigError(f"controller '{self.controller}' cannot run with human drivers (--human-share): it "
+                              f"plans for commanded vehicles alone")
         if not 1 <= self.scenarios <= MAX_SCENARIOS:
             raise ConfigError(f"scenarios must be at least 1 and at most {MAX_SCENARIOS:,}, got {self.scenarios:,}")
         if self.seed < 0:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from experiments.plan import evaluation_name, other_network, settings
+from experiments.plan import evaluation_name, human_setting, other_network, settings
 from experiments.registry import traits
 
 if TYPE_CHECKING:
@@ -78,14 +78,14 @@ def frame_of(cfg: ExperimentConfig, frames: dict, setting: str, controller: str)
 def table_i(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     rows = [{"controller": dt, "collision_share": s, **metrics_row(frames[evaluation_name("test", dt, s)])}
             for s in cfg.evaluate.collision_shares for dt in cfg.evaluate.dt_controllers]
-    rows += [{"controller": c, "collision_share": float("nan"), **metrics_row(frame_of(cfg, frames, "test", c))}
-             for c in cfg.evaluate.baselines]
+    rows += [{"controller": c, "collision_share": float("nan"), **metrics_row(f)}
+             for c in cfg.evaluate.baselines if (f := frame_of(cfg, frames, "test", c)) is not None]
     return pd.DataFrame(rows)
 
 
 def table_ii_scenarios(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     """Per scenario of the training distribution: length, return and collision of every controller."""
-    parts = {c: frame_of(cfg, frames, "train", c) for c in controllers(cfg)}
+    parts = {c: f for c in controllers(cfg) if (f := frame_of(cfg, frames, "train", c)) is not None}
     out = None
     for name, f in parts.items():
         f = f[["scenario", "length_s", "return", "collision"]].rename(
@@ -115,8 +115,9 @@ def table_ii(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     name = expert.upper()
     groups = {f"DT faster than {name}": ~crashed & (mine < theirs), f"DT not faster than {name}": ~crashed & (mine >= theirs),
               "DT collides": crashed, "all scenarios": pd.Series(True, index=s.index)}
-    every = controllers(cfg)
-    shown = [*cfg.evaluate.dt_controllers, *(c for c in cfg.evaluate.baselines if traits(c).reference)]
+    every = [c for c in controllers(cfg) if f"{c}_length_s" in s]
+    shown = [c for c in (*cfg.evaluate.dt_controllers, *(c for c in cfg.evaluate.baselines if traits(c).reference))
+             if c in every]
     rows = []
     for group, sel in groups.items():
         for c in every if group == "all scenarios" else shown:
@@ -173,6 +174,22 @@ def table_v(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_vi(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
+    """Per share of human drivers and controller: the test scenarios' metrics, the share of episodes
+    with a collision involving a human driver, and the mean length against the best of SUMO's own
+    rules in the same row (negative: shorter)."""
+    rows = []
+    for share in cfg.evaluate.human_shares:
+        setting = human_setting(cfg, share)
+        found = {c: f for c in controllers(cfg) if (f := frame_of(cfg, frames, setting, c)) is not None}
+        sumo = [f["length_s"].mean() for c, f in found.items() if not traits(c).drives]
+        for c, f in found.items():
+            rows.append({"human_share": share, "controller": c, **metrics_row(f),
+                         "collision_with_human": round(f["collision_with_human"].mean(), 3),
+                         "length_vs_sumo_s": round(f["length_s"].mean() - min(sumo), 2) if sumo else float("nan")})
+    return pd.DataFrame(rows)
+
+
 @dataclass(frozen=True)
 class Table:
     """One table of `intersect run`: what it is called, which settings it needs, how it is built."""
@@ -197,6 +214,10 @@ TABLES: dict[str, Table] = {
                 lambda cfg: ["test", "continuous"], table_iv),
     "V": Table("Table V: other traffic and intersection (DT trained on the experiment's own setting)",
                lambda cfg: [f"{cfg.env.network}-3", f"{other_network(cfg)}-{cfg.scenario.n_vehicles}"], table_v),
+    "VI": Table("Table VI: mixed traffic (each vehicle human-driven with probability human_share, driver "
+                "imperfection evaluate.human_sigma: SUMO's driver model moves it, nobody commands it; "
+                "length_vs_sumo_s: against the best of SUMO's rules)",
+                lambda cfg: list(dict.fromkeys(human_setting(cfg, p) for p in cfg.evaluate.human_shares)), table_vi),
 }
 
 

@@ -79,3 +79,44 @@ def test_one_dataset_serves_several_collision_shares(tiny):
     assert Dataset(tiny, collision_episodes=0).used.sum() == 12
     with pytest.raises(DatasetError, match="holds 3 collision episodes, 4 were asked for"):
         Dataset(tiny, collision_episodes=4)
+
+
+def test_a_mixed_dataset_records_who_is_human_and_the_windows_carry_it(tmp_path):
+    from sumo_bridge.scenarios import make_scenario
+
+    cfg_file = tmp_path / "mixed.yaml"
+    cfg_file.write_text("scenario:\n  human_share: 0.5\n  human_sigma: 0.5\ndataset:\n  shard_episodes: 4\n"
+                        "  collision_share: 0.25\n")
+    cfg = load_experiment(cfg_file)
+    generate(cfg, tmp_path / "data", episodes=8, workers=1, progress=False)
+    data = Dataset(tmp_path / "data")
+    flags = [data.episode(i)["humans"] for i in range(data.n_episodes)]
+    expert = [make_scenario(cfg.env.network, cfg.scenario, "train", cfg.dataset.seed, e, per_combination=True)
+              for e in range(sum(data.episode(i)["meta"]["source"] == 0 for i in range(data.n_episodes)))]
+    for f, scenario in zip(flags, expert):  # the scenario's own draw
+        assert f.tolist() == [int(v.human) for v in scenario.vehicles]
+    assert 0 < np.concatenate(flags).mean() < 1
+    w = data.windows(k=10, batch=32, rng=np.random.default_rng(0))
+    assert w["humans"].shape == (32, 10, 5) and set(np.unique(w["humans"])) == {0, 1}
+    assert np.all(w["humans"] == w["humans"][:, :1])  # one mix per episode
+
+
+def test_a_format_3_dataset_reads_with_nobody_human(tiny, tmp_path):
+    import json
+    import shutil
+
+    from dt.dataset import arrays_of, checksum_files
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    for entry in manifest["shards"]:  # as format 3 wrote them: no human flags
+        shard = old / entry["name"]
+        (shard / "humans.npy").unlink()
+        entry["checksum"] = checksum_files(shard, arrays_of(3))
+        (shard / "checksum").write_text(entry["checksum"] + "\n")
+    manifest["format_version"] = 3
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    data = Dataset(old)
+    assert data.episode(2)["humans"].tolist() == [0] * 5 and "final_state" in data.episode(2)
+    assert not data.windows(k=5, batch=8, rng=np.random.default_rng(0))["humans"].any()

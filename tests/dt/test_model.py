@@ -6,8 +6,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from dt.model import (BCConfig, BehaviourCloning, DecisionTransformer, DTConfig, KVCache, dropout, keep_mask,
-                      state_features, window_mask)
+from dt.model import (HUMAN_WEIGHTS, BCConfig, BehaviourCloning, DecisionTransformer, DTConfig, KVCache, dropout,
+                      keep_mask, split_humans, state_features, window_mask, with_humans)
 from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 
@@ -17,7 +17,7 @@ ENCODERS = {"flat": CFG, "vehicles": replace(CFG, state_encoder="vehicles", vehi
 
 def inputs(b: int = 2, k: int = 8, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(b, k, 1, generator=g), torch.randn(b, k, CFG.state_dim, generator=g),
+    return (torch.randn(b, k, 1, generator=g), torch.randn(b, k, CFG.input_dim, generator=g),
             torch.randn(b, k, CFG.n_slots, generator=g), torch.randint(0, 100, (b, k), generator=g))
 
 
@@ -183,7 +183,8 @@ def test_the_vehicle_encoder_treats_every_slot_alike():
     # encoder, one weight per slot and feature, does not).
     perm = torch.tensor([3, 0, 4, 1, 2])
     r, s, a, t = inputs()
-    s_perm = s.view(2, 8, 5, -1)[:, :, perm].reshape(2, 8, -1)
+    features, humans = split_humans(s, 5)
+    s_perm = with_humans(features.view(2, 8, 5, -1)[:, :, perm].reshape(2, 8, -1), humans[..., perm])
     for name, equivariant in (("vehicles", True), ("flat", False)):
         torch.manual_seed(0)
         m = DecisionTransformer(replace(ENCODERS[name], past_actions=False)).eval()
@@ -239,7 +240,7 @@ def test_the_training_attention_path_computes_what_the_fused_one_does(steps):
 def test_behaviour_cloning_steps_compute_what_it_computes_on_the_whole_episode():
     cfg = BCConfig(history_steps=4, hidden=32, layers=2, dropout=0.0)
     m = BehaviourCloning(cfg).eval()
-    states = torch.randn(3, 12, cfg.state_dim)
+    states = torch.randn(3, 12, cfg.input_dim)
     whole = m(None, states, None, None)
     cache, rows = m.new_cache(3), torch.arange(3)
     stepped = torch.stack([m.step(cache, rows, None, states[:, t], None, None) for t in range(12)], dim=1)
@@ -258,3 +259,30 @@ def test_bad_bc_values_are_refused():
         BCConfig(history_steps=0)
     with pytest.raises(ConfigError, match="bc.dropout"):
         BCConfig(dropout=1.0)
+
+
+def _with_flags(s: torch.Tensor, flags: torch.Tensor) -> torch.Tensor:
+    return with_humans(split_humans(s, CFG.n_slots)[0], flags.expand(*s.shape[:-1], CFG.n_slots))
+
+
+@pytest.mark.parametrize("kind", ["flat", "vehicles", "bc"])
+def test_the_human_flags_are_read_only_through_their_own_weights_which_start_at_zero(kind):
+    torch.manual_seed(0)
+    m = (BehaviourCloning(BCConfig(history_steps=4, hidden=32, layers=2, dropout=0.0)) if kind == "bc"
+         else DecisionTransformer(ENCODERS[kind])).eval()
+    (name,) = [n for n, _ in m.named_parameters() if n in HUMAN_WEIGHTS]
+    assert [n for n, _ in m.named_parameters()][-1] == name  # last: the optimiser's order is as without it
+    r, s, a, t = inputs()
+    nobody, somebody = _with_flags(s, torch.zeros(5)), _with_flags(s, torch.tensor([1.0, 0, 0, 1, 0]))
+    with torch.no_grad():
+        assert torch.equal(m(r, nobody, a, t), m(r, somebody, a, t))
+        m.human.weight.normal_(0.0, 0.5)
+        assert not torch.allclose(m(r, nobody, a, t), m(r, somebody, a, t))
+
+
+def test_without_human_drivers_the_flag_weights_get_no_gradient():
+    m = DecisionTransformer(CFG)
+    r, s, a, t = inputs()
+    ((m(r, _with_flags(s, torch.zeros(5)), a, t) - a) ** 2).mean().backward()
+    assert torch.count_nonzero(m.human.weight.grad) == 0
+    assert torch.count_nonzero(m.embed_state.weight.grad) > 0

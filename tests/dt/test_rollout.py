@@ -182,6 +182,32 @@ def test_a_chunk_model_commands_the_weighted_mean_of_what_its_chunks_predicted_f
     assert len(accels[0]) != len(accels[1]) or not np.allclose(accels[0], accels[1])  # the option reaches the policy
 
 
+def test_a_model_trained_on_mixed_traffic_learns_from_the_human_flags_and_reads_them_in_rollouts(tmp_path):
+    import torch
+
+    from dt.policy import BatchedDT
+    from sumo_bridge.types import Observation
+
+    cfg = tmp_path / "mixed.yaml"
+    cfg.write_text(CONFIG + "scenario:\n  human_share: 0.5\n  human_sigma: 0.5\n")
+    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
+    run = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
+                     "--no-progress").returncode == 0
+    policy = BatchedDT(run)
+    assert torch.count_nonzero(policy.model.human.weight) > 0
+    zeros = (0.0,) * 5
+    obs = [Observation(0.0, zeros, zeros, zeros, zeros, zeros * 2, zeros, (1,) * 5, human=flags)
+           for flags in ((False,) * 5, (True, False, False, True, False))]
+    inputs = policy._inputs(obs, [{"vehicles": list(range(5))}] * 2)
+    assert inputs.shape == (2, 55) and inputs[:, 50:].tolist() == [[0] * 5, [1, 0, 0, 1, 0]]
+    assert torch.equal(inputs[0, :50], inputs[1, :50])
+    out = tmp_path / "sim"
+    done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "4", "--batch", "2",
+                     "--human-share", "0.5", "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert pd.read_csv(out / "episodes.csv")["humans"].sum() > 0
+
 
 def test_continuous_flow_gives_each_driving_vehicle_a_slot_and_frees_it_on_leaving():
     from dt.policy import _assign_slots

@@ -182,10 +182,33 @@ def test_loss_weights_drop_padding_and_parked_slots_and_stress_changes_of_action
     batch = {"states": np.zeros((1, k, n, 6), np.float32), "route_pos": np.zeros((1, k, n), np.float32),
              "status": np.ones((1, k, n), np.int8), "rtg": np.zeros((1, k), np.float32),
              "timesteps": np.arange(k, dtype=np.int32)[None], "mask": np.array([[1, 1, 1, 0]], np.float32),
-             "actions": np.tile(np.array([0.0, 0.0, 1.5, 1.5], np.float32)[None, :, None], (1, 1, n))}
+             "actions": np.tile(np.array([0.0, 0.0, 1.5, 1.5], np.float32)[None, :, None], (1, 1, n)),
+             "humans": np.zeros((1, k, n), np.uint8)}
     batch["status"][0, :, 4] = 0  # slot 4 waits throughout
     norm = Normaliser(np.zeros(50), np.ones(50), 1000.0, 0.0)
     *_, plain = batch_tensors(batch, norm, torch.device("cpu"))
     *_, weighted = batch_tensors(batch, norm, torch.device("cpu"), change_weight=10.0)
     assert plain[0, :, 0].tolist() == [1, 1, 1, 0] and plain[0, :, 4].tolist() == [0, 0, 0, 0]
     assert weighted[0, :, 0].tolist() == [1, 1, 10, 0] and weighted[0, :, 4].tolist() == [0, 0, 0, 0]
+    batch["humans"][0, :, 1] = 1  # slot 1 is a human driver: its recorded command moved nothing
+    _, states, *_, mixed = batch_tensors(batch, norm, torch.device("cpu"))
+    assert mixed[0, :, 1].tolist() == [0, 0, 0, 0] and mixed[0, :, 0].tolist() == [1, 1, 1, 0]
+    assert states.shape == (1, k, 55) and states[0, :, 50:].tolist() == [[0, 1, 0, 0, 0]] * k  # the flags, last
+
+
+def test_a_model_saved_before_the_human_flags_loads_with_them_at_zero(setup, tmp_path):
+    from safetensors.torch import save_file
+
+    cfg, data = setup
+    out = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
+                     "--no-progress").returncode == 0
+    weights = out / "checkpoint" / "model.safetensors"
+    saved = load_file(weights)
+    assert torch.count_nonzero(saved["human.weight"]) == 0  # trained without human drivers: untouched
+    save_file({k: v for k, v in saved.items() if k != "human.weight"}, weights)  # as saved before them
+    model, _, _ = load_model(out)
+    assert torch.count_nonzero(model.human.weight) == 0
+    save_file({k: v for k, v in saved.items() if k != "embed_state.weight"}, weights)
+    with pytest.raises(Exception, match="missing"):
+        load_model(out)

@@ -31,7 +31,7 @@ def test_a_rollout_is_given_the_returns_to_go_the_model_had(tmp_path):
     n = 8
     shard = ShardData(np.zeros((n, 5, 6), np.float32), np.ones((n, 5), np.int8), np.zeros((n, 5), np.float32),
                       np.zeros((n, 5), np.float32), np.concatenate([rewards, rewards]), np.tile(np.arange(4), 2),
-                      episodes, np.zeros((2, 5, 6), np.float32), np.full((2, 5), 2, np.int8))
+                      episodes, np.zeros((2, 5, 6), np.float32), np.full((2, 5), 2, np.int8), np.zeros((2, 5), np.uint8))
     digest = write_shard(shard, tmp_path / "s")
     write_json_atomic({"format_version": FORMAT_VERSION,
                        "shards": [{"name": "s", "source": "rollout", "episodes": 2, "checksum": digest}]},

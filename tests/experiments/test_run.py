@@ -24,7 +24,8 @@ EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
 TINY = {"dataset": {"episodes": 36, "shard_episodes": 12}, "model": {"n_layer": 1},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
-        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0}}
+        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0,
+                     "human_shares": [0.5, 1.0]}}
 TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3, "first_iteration": 1}}
 
 
@@ -55,7 +56,7 @@ def test_every_experiment_file_loads_and_validates(path):
     # the end-to-end runs cut the depth: the file's own model is built and run here, one window
     m, k = DecisionTransformer(cfg.model).eval(), cfg.model.context_k
     with torch.no_grad():
-        pred = m(torch.zeros(1, k, 1), torch.zeros(1, k, cfg.model.state_dim), torch.zeros(1, k, cfg.model.n_slots),
+        pred = m(torch.zeros(1, k, 1), torch.zeros(1, k, cfg.model.input_dim), torch.zeros(1, k, cfg.model.n_slots),
                  torch.arange(k)[None])
     assert pred.shape[:2] == (1, k) and torch.isfinite(pred).all() and pred.abs().max() <= 1.5
 
@@ -98,6 +99,12 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, reque
         assert {"dt+filter", "bc"} <= set(t4["controller"])
     if "II" in cfg.evaluate.tables:
         assert (out / "fig3_loss.png").is_file() and list((out / "fcd").glob("*.sumocfg"))
+    if "VI" in cfg.evaluate.tables:
+        t6 = pd.read_csv(out / "table_VI.csv")
+        assert sorted(set(t6["human_share"])) == [0.5, 1.0] and "collision_with_human" in t6
+        assert "optimal" not in set(t6["controller"])  # its schedule commands every vehicle
+        everyone = t6[t6["human_share"] == 1.0].set_index("controller")["avg_length_s"]
+        assert everyone["aim"] == everyone["dt"] == everyone["sumo-priority"]  # nobody left to command
     resolved = yaml.safe_load((out / "config.yaml").read_text())
     assert resolved["evaluate"]["scenarios"] == 3 and resolved["model"] == json.loads(
         json.dumps(resolved["model"]))
