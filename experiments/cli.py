@@ -14,7 +14,7 @@ from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
 from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
 from experiments.generate import generate
 from experiments.outputs import output_folder
-from experiments.registry import BASELINES, LEARNED, known_names, make_controller
+from experiments.registry import BASELINES, LEARNED, known_names, make_controller, traits
 from experiments.simulate import SimulateJob, default_workers, simulate, simulate_to, worker_pool, write_csv_atomic
 from experiments.tables import SUMMARY_COLUMNS, format_table, summary_table
 from networks import NETWORKS
@@ -173,7 +173,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 def cmd_baselines(args: argparse.Namespace) -> None:
     _validate(args)
     workers = workers_for(args.workers)
-    jobs = [_job(args, network, controller) for network in NETWORKS for controller in BASELINES]
+    left_out = [c for c in BASELINES if args.human_share > 0 and not traits(c).human_drivers]
+    jobs = [_job(args, network, controller) for network in NETWORKS for controller in BASELINES
+            if controller not in left_out]
     with output_folder(args.out) as out:
         with worker_pool(workers) as pool:
             frames = [simulate(job, workers, progress=not args.no_progress, pool=pool)[0] for job in jobs]
@@ -182,6 +184,8 @@ def cmd_baselines(args: argparse.Namespace) -> None:
         write_csv_atomic(episodes, out / "episodes.csv")
         write_csv_atomic(table, out / "summary.csv")
     print(format_table(table))
+    if left_out:
+        print(f"\nleft out, as they plan for commanded vehicles alone: {', '.join(left_out)}")
     print(f"\nwrote {out / 'episodes.csv'} and {out / 'summary.csv'}")
 
 

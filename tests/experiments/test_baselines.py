@@ -26,3 +26,16 @@ def test_uncoordinated_collides_often(network):
                            workers=1, progress=False)
     assert episodes["collision"].mean() > 0.2
     assert (episodes["collision_geometric"] | ~episodes["collision_sumo"]).all()
+
+
+def test_baselines_with_human_drivers_leave_out_those_that_command_every_vehicle(tmp_path):
+    import pandas as pd
+
+    from tests.cli import intersect
+
+    done = intersect("baselines", "--scenarios", "1", "--human-share", "0.5", "--workers", "1", "--out",
+                     str(tmp_path / "out"), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert "left out, as they plan for commanded vehicles alone: aim-replan, optimal" in done.stdout
+    ran = set(pd.read_csv(tmp_path / "out" / "episodes.csv")["controller"])
+    assert {"aim", "sumo-priority", "uncoordinated"} <= ran and not {"optimal", "aim-replan"} & ran
