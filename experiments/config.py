@@ -132,8 +132,10 @@ class EvaluateConfig:
             raise ConfigError("continuous_s and arrival_rate_vps must be > 0, continuous_episodes and max_in_area >= 1")
         if self.target_return < 0:
             raise ConfigError(f"target_return must be >= 0, got {self.target_return}")
-        if not self.human_shares or any(not 0 <= p <= 1 for p in self.human_shares):
-            raise ConfigError(f"human_shares must be a non-empty list of values in [0, 1], got {list(self.human_shares)}")
+        if (not self.human_shares or any(not 0 <= p <= 1 for p in self.human_shares)
+                or len(set(self.human_shares)) < len(self.human_shares)):
+            raise ConfigError(f"human_shares must be a non-empty list of distinct values in [0, 1], got "
+                              f"{list(self.human_shares)}")
         if not 0 <= self.human_sigma <= 1:
             raise ConfigError(f"human_sigma must be in [0, 1], got {self.human_sigma}")
         check_names(self.baselines, "baselines", lambda t: not t.needs_model, "a controller that needs no model")
@@ -185,6 +187,13 @@ class ExperimentConfig:
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")
+        if self.scenario.human_share > 0:  # the experts then drive beside human drivers
+            experts = {"dataset.expert": self.dataset.expert, **({"dagger.expert": self.dagger.expert}
+                                                                 if self.dagger.rounds else {})}
+            for key, name in experts.items():
+                if not traits(name).human_drivers:
+                    raise ConfigError(f"{key} '{name}' plans for commanded vehicles alone: it cannot drive "
+                                      f"with scenario.human_share {self.scenario.human_share}")
 
 
 _SCALARS: dict[str, tuple[type, ...]] = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
