@@ -140,6 +140,26 @@ class Humans:
                                 else np.full(self.n_tiles, NEVER, dtype=np.int64))
         return self._cache[key]
 
+    def before_block(self, i: int, automated: Earliest, tiles: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """For rows of per-tile last steps (R, T) on `tiles`: whether commanded vehicle i is out of every
+        tile before any human not behind it may hold it."""
+        return np.all(last < self.block(i, automated)[tiles], axis=-1)
+
+    def clear_of(self, i: int, cells: tuple[np.ndarray, np.ndarray], owner: np.ndarray, automated: Earliest,
+                 following: Earliest, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float) -> bool:
+        """Whether commanded vehicle i may take the (step, tile) `cells` and move on between `hi_m` and
+        `lo_m` (from now): no cell is held when a human driver may be in its tile, it keeps its spacing
+        to each human it shares a lane with, and the humans behind it on its arm, free to follow it from
+        now on (`following`: the bounds with i's new reservation), can get into no tile of the table
+        `owner` before the vehicles holding it (other than those they follow) have left."""
+        steps, tiles = cells
+        if np.any(steps >= self.block(i, automated)[tiles]):
+            return False
+        for h in self.behind(i):
+            if held_after(owner, self.first(h, following, cache=False), set(self.ahead(h))):
+                return False
+        return self.spaced(i, hi_m, lo_m, spacing_m)
+
     def behind(self, i: int) -> list[int]:
         """The humans behind i on its arm."""
         return [h for h in self.live() if i in self.ahead(h)]
@@ -165,6 +185,19 @@ class Humans:
         fast = s + dt * np.cumsum(go_speeds(v, self.accel_mps2, dt, ctx.v_max_mps, 0.0, n - 1))
         slow = np.concatenate(([s], brake_positions(s, v, self.decel_mps2, dt, 1.0)))
         return np.concatenate(([s], fast)), padded(slow, n)[:n]
+
+
+def commanded_earliest(step: int, track: Callable[[int], tuple[int, np.ndarray] | None],
+                       line_m: Callable[[int], float]) -> Earliest:
+    """A coordinator's lower bound on the step at which its vehicle j's front reaches each position: along
+    the fastest positions it holds (`track(j)`: start step and positions) where it holds a reservation,
+    else now up to its line and never beyond it."""
+    def at(j: int, ys: np.ndarray) -> np.ndarray:
+        held = track(j)
+        if held is not None:
+            return held[0] + np.searchsorted(held[1], ys, side="left")
+        return np.where(ys > line_m(j) + 1e-6, NEVER, step)
+    return at
 
 
 def held_after(owner: np.ndarray, first: np.ndarray, followed: set[int]) -> bool:

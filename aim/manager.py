@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from aim.humans import NEVER, Humans, held_after
+from aim.humans import Earliest, Humans, commanded_earliest
 from aim.schedule import accel_time_s
 from aim.tiles import RouteCoverage, network_coverage
 from sumo_bridge.errors import ConfigError
@@ -371,30 +371,20 @@ class AimController:
               and (not self.humans or self._clear_of_humans(i, plan, cells)))
         return (plan, cells) if ok else None
 
-    def _earliest(self, plans: dict[int, Plan]):
-        """A lower bound on the step at which vehicle j's front reaches each position: its plan's (`plans`
-        stands in for some), or, without one, never beyond the point it stops at."""
-        def at(j: int, ys: np.ndarray) -> np.ndarray:
+    def _earliest(self, plans: dict[int, Plan]) -> Earliest:
+        """Bounds on the commanded vehicles' progress (`commanded_earliest`): each one's plan (`plans`
+        stands in for some), or, without one, its stopping point."""
+        def track(j: int) -> tuple[int, np.ndarray] | None:
             plan = plans.get(j, self.plans[j])
-            if plan is not None:
-                return plan.start_step + np.searchsorted(plan.pos_m, ys, side="left")
-            line = self.ctx.routes[j].box_entry_m - self.cfg.stop_margin_m
-            return np.where(ys > line + 1e-6, NEVER, self.humans.step)
-        return at
+            return None if plan is None else (plan.start_step, plan.pos_m)
+        return commanded_earliest(self.humans.step, track,
+                                  lambda j: self.ctx.routes[j].box_entry_m - self.cfg.stop_margin_m)
 
     def _clear_of_humans(self, i: int, plan: Plan, cells: tuple[np.ndarray, np.ndarray]) -> bool:
-        """No tile of the plan is held when a human driver may be in it, it keeps its spacing to each
-        one it shares a lane with, and the humans behind i on its arm, free to follow it from now on, can
-        get into no tile before the vehicles holding it (other than those they follow) have left."""
-        humans, (steps, tiles) = self.humans, cells
-        if np.any(steps >= humans.block(i, self._earliest({}))[tiles]):
-            return False
-        for h in humans.behind(i):
-            if held_after(self.table.owner, humans.first(h, self._earliest({i: plan}), cache=False),
-                          set(humans.ahead(h))):
-                return False
-        pos = plan.pos_m[humans.step - plan.start_step:]
-        return humans.spaced(i, pos, pos, self.ctx.vehicle_length_m + self.cfg.follow_gap_m)
+        """The plan keeps out of every human driver's way (`Humans.clear_of`)."""
+        pos = plan.pos_m[self.humans.step - plan.start_step:]
+        return self.humans.clear_of(i, cells, self.table.owner, self._earliest({}), self._earliest({i: plan}), pos,
+                                    pos, self.ctx.vehicle_length_m + self.cfg.follow_gap_m)
 
     def _clear_behind(self, i: int, plan: Plan) -> bool:
         """An offer slower than accelerating leaves room for whoever comes behind on the arm: every driving
@@ -445,8 +435,11 @@ class AimController:
         v, s = play_forward(pos, speed, pos, route.length_m, ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
         fastest = Plan(step, v, s)
         granted = self._granted(i, fastest)
-        if granted is not None or pos >= route.box_entry_m or not self._free_plans(i, [fastest], humans_only=True)[0]:
-            return granted  # (the last: a human may be in a tile before even the fastest plan has left it)
+        if granted is not None or pos >= route.box_entry_m:
+            return granted
+        tiles, _, last = cell_windows(fastest, self.cover[i], self.buffer_steps)
+        if self.humans and not self.humans.before_block(i, self._earliest({}), tiles, last):
+            return None  # a human may be in a tile before even the fastest plan has left it, so before any
         hold, ramp_from = slow_choices(pos, speed, route.box_entry_m, self._offer_holds, self._offer_arrivals,
                                        ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2)
         for first in range(0, len(hold), _OFFER_CHUNK):
@@ -461,18 +454,17 @@ class AimController:
                     return granted
         return self._stop_and_go(i, pos, speed, step)
 
-    def _free_plans(self, i: int, plans: list[Plan], humans_only: bool = False) -> np.ndarray:
-        """Which plans (all from i's state now) hold no reserved cell (unless `humans_only`) and none a
-        human driver may reach first: the first tests of `_granted`, for several plans at once. No plan
-        leaves a tile earlier than the fastest, so where a human may be before that, every plan is refused."""
+    def _free_plans(self, i: int, plans: list[Plan]) -> np.ndarray:
+        """Which plans (all from i's state now) hold no reserved cell and none a human driver may reach
+        first: the first tests of `_granted`, for several plans at once."""
         windows = [cell_windows(p, self.cover[i], self.buffer_steps) for p in plans]
         tiles = windows[0][0]  # the same for plans from the same position
         if not len(tiles):
             return np.ones(len(plans), dtype=bool)
         first, last = np.array([w[1] for w in windows]), np.array([w[2] for w in windows])
-        free = np.ones(len(plans), dtype=bool) if humans_only else self.table.free_windows(tiles, first, last)
+        free = self.table.free_windows(tiles, first, last)
         if self.humans:
-            free &= np.all(last < self.humans.block(i, self._earliest({}))[tiles], axis=1)
+            free &= self.humans.before_block(i, self._earliest({}), tiles, last)
         return free
 
     def _stop_and_go(self, i: int, pos: float, speed: float, step: int) -> tuple[Plan, tuple] | None:

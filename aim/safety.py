@@ -75,7 +75,7 @@ import numpy as np
 from aim.manager import ReservationTable, offer_grid, slow_choices, slow_profiles
 from aim.tiles import network_coverage
 from sumo_bridge.errors import ConfigError
-from aim.humans import NEVER, Humans, held_after
+from aim.humans import Earliest, Humans, commanded_earliest
 from aim.kinematics import (brake_positions, brake_spread_m, go_positions, go_spread_m, next_speed, padded,
                             slow_edge, stop_distance_m)
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
@@ -800,14 +800,9 @@ class Supervisor:
         k_in = np.array([np.searchsorted(row, s_in, side="left") for row in pos]) - 1
         k_out = np.minimum(np.array([np.searchsorted(row, s_out, side="left") for row in pos]), n - 1)
         first, last = self._windows(self._step, k_in, k_out, tiles)
-        base, top = int(first.min()), int(last.max())
-        self.table.ensure(top)
-        held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
-                               np.cumsum(self.table.owner[base:top + 1, tiles] >= 0, axis=0)))
-        cols = np.arange(len(tiles))
-        free = np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+        free = self.table.free_windows(tiles, first, last)
         if self.humans:  # and out of each tile before a human driver may be in it
-            free &= np.all(last < self.humans.block(i, self._earliest({}))[tiles][None, :], axis=1)
+            free &= self.humans.before_block(i, self._earliest({}), tiles, last)
         return free
 
     def _profile_tube(self, i: int, pos: np.ndarray, speed: np.ndarray) -> Tube:
@@ -944,29 +939,19 @@ class Supervisor:
         the vehicle behind it out of its way, so that vehicle may ask for a tube."""
         return self.human[j] and self._obs.route_pos[j] - self.ctx.vehicle_length_m >= self.box_entry[j]
 
-    def _earliest(self, tubes: dict[int, Tube]):
-        """A lower bound on the step at which commanded vehicle j's front reaches each position: a
-        committed one's fast edge (`tubes` stands in for some), a free one never beyond its line."""
-        def at(j: int, ys: np.ndarray) -> np.ndarray:
+    def _earliest(self, tubes: dict[int, Tube]) -> Earliest:
+        """Bounds on the commanded vehicles' progress (`commanded_earliest`): a committed one's fast edge
+        (`tubes` stands in for some), a free one's line."""
+        def track(j: int) -> tuple[int, np.ndarray] | None:
             tube = tubes.get(j, self.tubes[j])
-            if tube is not None:
-                return tube.start + np.searchsorted(tube.hi, ys, side="left")
-            return np.where(ys > self._line(j) + 1e-6, NEVER, self._step)
-        return at
+            return None if tube is None else (tube.start, tube.hi)
+        return commanded_earliest(self._step, track, self._line)
 
     def _clear_of_humans(self, i: int, tube: Tube, cells: tuple[np.ndarray, np.ndarray]) -> bool:
-        """No tile of i's tube is held when a human driver may be in it, i keeps its spacing to each one
-        it shares a lane with, and the humans behind i on its arm, free to follow its tube from now on,
-        can get into no tile before the vehicles holding it (other than those they follow) have left."""
-        humans, steps, tiles = self.humans, *cells
-        if len(steps) and np.any(steps >= humans.block(i, self._earliest({}))[tiles]):
-            return False
-        for h in humans.behind(i):
-            if held_after(self.table.owner, humans.first(h, self._earliest({i: tube}), cache=False),
-                          set(humans.ahead(h))):
-                return False
+        """i's tube keeps out of every human driver's way (`Humans.clear_of`)."""
         n = tube.end - self._step + 1
-        return humans.spaced(i, tube.at(self._step, n, "hi"), tube.at(self._step, n, "lo"), self.spacing_m)
+        return self.humans.clear_of(i, cells, self.table.owner, self._earliest({}), self._earliest({i: tube}),
+                                    tube.at(self._step, n, "hi"), tube.at(self._step, n, "lo"), self.spacing_m)
 
     # ---- the invariant, for tests ------------------------------------------------------------------------
     def _assert_invariant(self, obs: Observation, driving: list[int], step: int) -> None:

@@ -78,7 +78,6 @@ class ShardData:
     humans: np.ndarray
 
 
-
 def final_arrays(observations: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(E, n, 6) states, (E, n) status and (E, n) human flags of each episode's last observation, for
     a shard."""

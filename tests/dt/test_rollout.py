@@ -30,6 +30,18 @@ model:
 """
 
 
+def trained(tmp_path, extra: str):
+    """A tiny Decision Transformer of CONFIG plus `extra`, trained on 12 generated episodes: its
+    experiment file and its run folder."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(CONFIG + extra)
+    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
+    run = tmp_path / "run"
+    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
+                     "--no-progress").returncode == 0
+    return cfg, run
+
+
 def late_commands(model, scenarios: int, batch: int, from_s: float) -> list[tuple[float, float]]:
     """The DT's proposals (within the limits) and what the filter commanded, for every driving vehicle
     from `from_s` on, on the test scenarios that `intersect simulate` drives."""
@@ -52,12 +64,7 @@ def late_commands(model, scenarios: int, batch: int, from_s: float) -> list[tupl
 @pytest.mark.slow
 @pytest.mark.parametrize("encoder", ["flat", "vehicles"])
 def test_train_then_simulate_end_to_end(tmp_path, encoder):
-    cfg = tmp_path / "tiny.yaml"
-    cfg.write_text(CONFIG + f"  state_encoder: {encoder}\n  vehicle_embd: 8\n  vehicle_heads: 2\n")
-    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
-    run = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress").returncode == 0
+    cfg, run = trained(tmp_path, f"  state_encoder: {encoder}\n  vehicle_embd: 8\n  vehicle_heads: 2\n")
     outs = []
     for workers in ("1", "2"):
         out = tmp_path / f"sim{workers}"
@@ -136,12 +143,7 @@ def test_a_chunk_model_commands_the_weighted_mean_of_what_its_chunks_predicted_f
     from sumo_bridge.episode import run_episode
     from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 
-    cfg = tmp_path / "chunks.yaml"
-    cfg.write_text(CONFIG + "  action_horizon: 4\n  ensemble_age_weight: 0.5\n")
-    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
-    run = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress").returncode == 0
+    _, run = trained(tmp_path, "  action_horizon: 4\n  ensemble_age_weight: 0.5\n")
     env, scenario = IntersectionEnv(EnvConfig()), make_scenario("four_way", ScenarioConfig(), "test", 0, 1)
 
     def drive_and_replay(weight):
@@ -188,12 +190,7 @@ def test_a_model_trained_on_mixed_traffic_learns_from_the_human_flags_and_reads_
     from dt.policy import BatchedDT
     from sumo_bridge.types import Observation
 
-    cfg = tmp_path / "mixed.yaml"
-    cfg.write_text(CONFIG + "scenario:\n  human_share: 0.5\n  human_sigma: 0.5\n")
-    generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
-    run = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress").returncode == 0
+    _, run = trained(tmp_path, "scenario:\n  human_share: 0.5\n  human_sigma: 0.5\n")
     policy = BatchedDT(run)
     assert torch.count_nonzero(policy.model.human.weight) > 0
     zeros = (0.0,) * 5
