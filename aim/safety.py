@@ -3,8 +3,11 @@
 The invariant, checked for the state after every step. Each driving vehicle is either
 
 - free: braking at the limit b from now on it stops before its entry line (`stop_margin_m` short of
-  it) and a spacing behind the least positions its leader on the arm can be at; and, while another
-  vehicle is still to enter its arm, it can get far enough ahead for the entrant to stop behind it; or
+  it) and a spacing behind the least positions its leader on the arm can be at; and, while vehicles are
+  still to enter its arm, its queue (the free vehicles at the arm's back) can let each of them in: with
+  every vehicle of the queue accelerating as far as it can while able to stop before its line and
+  behind the least future of the one ahead (the first: of the committed or human vehicle ahead of the
+  queue), each entrant can, at its entry, stop a spacing behind the last (`_lets_in`); or
 - committed: it holds a reservation (tiles x steps, with a static buffer, and time buffers under noise)
   of every position between the two edges of its tube: the fast edge, full acceleration from where it
   committed (noise at its bound on every step), and the slow edge, `commit_min_accel_mps2` from there
@@ -17,9 +20,11 @@ A free vehicle never enters the box and a committed one only inside a tube no ot
 no two footprints meet while the invariant holds. Why the filter can always keep it:
 
 - braking keeps a free vehicle free: its braking future can only shrink, and its followers' bounds
-  were taken against exactly the least future of it. With an entrant due behind it, it is instead
-  raised to the least acceleration that still leaves the entrant room, as far as its line and its
-  leader allow (judged up to the entrant's entry without passing the point from which it can stop);
+  were taken against exactly the least future of it. With entrants due behind its queue, it is instead
+  raised to the least acceleration that keeps the queue able to let them in, as far as its line and
+  its leader allow. One exists while the invariant holds: the queue's own witness, each of its vehicles
+  accelerating as far as it can, is one for every vehicle in turn, front first, the ones ahead as
+  already decided; a front vehicle the queue needs beyond where it can stop asks for the box;
 - accelerating keeps a committed vehicle in its tube: the slow edge never outruns full acceleration;
 - every constraint is monotone in the vehicle's own acceleration, so the accelerations that keep it
   form an interval; the filter keeps the proposal if it lies inside and otherwise moves it to the
@@ -30,7 +35,7 @@ no two footprints meet while the invariant holds. Why the filter can always keep
   integrates as it was built), and it never falls behind the vehicle's braking future, which is what
   the vehicles behind it were kept clear of: committing to it keeps them free. The next entrant was
   kept clear of i accelerating away, which a slow profile need not do: a profile is offered only if
-  the entrant can stop behind it from its entry.
+  the rest of i's queue can still let its entrants in behind it.
   At the point from which it can still stop, the alternative to a profile is braking at the limit,
   which leaves the vehicles behind less room than any profile does.
 - `early_offers` (off by default: it overrides proposals that keep the invariant, so the filter is
@@ -44,7 +49,8 @@ Human drivers (mixed traffic) are not corrected: a tube is reserved only if it k
 Liveness: a committed vehicle's slow edge leaves the route in bounded time, and its reservation goes
 with it (a tile's cells are given back as soon as the vehicle has passed them), so a free vehicle that
 the inner controller wants to move gets a reservation once the box in front of it is free. A vehicle
-the inner controller itself holds still is not moved by the filter: it waits where it was held.
+the inner controller itself holds still is moved by the filter only as far as the entrants behind it
+need room: then it waits where it was held.
 
 Noise (executed speed x (1 + u), |u| <= `speed_noise`): the next step is judged at both ends of the
 bound exactly; the fast edge compounds the bound step after step (exact, as the dynamics are
@@ -57,11 +63,11 @@ of their stops (sqrt(s_i^2 + s_j^2) rather than s_i + s_j).
 Noise that stays at its bound step after step is beyond what any controller can answer: at speed v
 braking changes the executed speed by (v - b dt)(1 + u) - v, which is >= 0 for v >= b dt (1 + u) / u
 (7.65 m/s at u = 0.02, b = 1.5 m/s^2, dt = 0.1 s). Two gaps are known and counted rather than hidden:
-where no acceleration keeps the invariant (a vehicle squeezed between a slow leader and an entrant, or
-pushed out by noise, also behind a tube that has ended), the filter brakes a free vehicle (one that
-cannot leave an entrant room goes as fast as its line and leader allow) or accelerates a committed
-one, and counts the vehicle-step in `filter_infeasible`. The free vehicle ahead of one so counted is
-then held to leave it room to stop, as it would an entrant, where its own line and leader allow.
+where no acceleration keeps the invariant (an arm with more vehicles than it can queue and none let into
+the box, or a vehicle pushed out by noise, also behind a tube that has ended), the filter brakes a free
+vehicle (one whose queue cannot let its entrants in goes as fast as its line and leader allow) or
+accelerates a committed one, and counts the vehicle-step in `filter_infeasible`. The free vehicle
+ahead of one so counted is then held to leave it room to stop, where its own line and leader allow.
 docs: README, "The safety filter".
 """
 from __future__ import annotations
@@ -162,7 +168,7 @@ class Tube:
     `start`, `start` + 1, ... (both run until the slow edge has left the route). `lo_speed[k]` bounds
     the slow edge from step k on: it never moves on faster than full acceleration from that speed."""
 
-    __slots__ = ("start", "hi", "lo", "lo_speed", "end", "offered", "hi_list", "lo_list", "lo_speed_list")
+    __slots__ = ("start", "hi", "lo", "lo_speed", "end", "offered", "hi_list", "lo_list", "lo_speed_list", "track")
 
     def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray,
                  offered: bool = False) -> None:
@@ -177,6 +183,8 @@ class Tube:
         self.hi_list, self.lo_list = self.hi.tolist(), self.lo.tolist()
         self.lo_speed_list = lo_speed.tolist()
         """The edges as lists, for the per-step checks in plain floats."""
+        self.track: tuple[int, list[float], list[float]] | None = None
+        """What it leaves a queue behind it (`Supervisor._lead_track`), once asked."""
 
     def at(self, step: int, n: int, edge: str) -> np.ndarray:
         """`n` positions of one edge from `step`; NaN where the tube has ended (the vehicle is gone)."""
@@ -186,6 +194,16 @@ class Tube:
         part = arr[max(k, 0):max(k, 0) + n]
         out[:len(part)] = part
         return out
+
+
+@dataclass
+class Queue:
+    """The free commanded vehicles at the back of an arm (front first), the vehicle ahead of them (None if
+    none), and the vehicles still to enter the arm behind them (`Supervisor._queues`)."""
+
+    members: list[int]
+    lead: int | None
+    entrants: list[int]
 
 
 @dataclass
@@ -267,12 +285,15 @@ class Supervisor:
             self._assert_invariant(obs, driving, step)
         self._was_flagged, self._flagged = self._flagged, set()
         self._step, self._obs, self._futures, self._future_lists = step, obs, {}, {}
+        self._decided, self._uppers, self._tracks, self._room_memo = {}, {}, {}, {}
         pos, entry, human = obs.route_pos, self.box_entry, self.human
         order = sorted(driving, key=lambda i: entry[i] - pos[i])
         if self.humans:
             order = [i for i in order if not human[i]]
             self.humans.begin(obs, step)
         leaders = self._leaders(obs, driving)
+        if self.cfg.check_invariant:
+            self._assert_queues()
         props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
         speed, tubes, n_props = obs.speed, self.tubes, len(props)
         for i in order:
@@ -280,7 +301,7 @@ class Supervisor:
             a_p = _carried_out(speed[i], 0.0 if a_p != a_p else min(max(a_p, -lim), lim), dt, vmax)
             a = self._committed_accel(i, a_p) if tubes[i] is not None else self._free_accel(i, a_p, leaders)
             a = _carried_out(speed[i], a, dt, vmax)
-            out[i] = a
+            out[i] = self._decided[i] = a
             if abs(a - a_p) > 1e-9:
                 stats.changed += 1
                 stats.change_sum_mps2 += abs(a - a_p)
@@ -289,37 +310,34 @@ class Supervisor:
 
     def _leaders(self, obs: Observation, driving: list[int]) -> dict[int, int]:
         """Each driving vehicle's nearest driving vehicle ahead on its arm; and, kept for this step, the
-        next vehicle still to enter each arm behind the last one on it."""
-        origins, pos, out, last = self.origins, obs.route_pos, {}, {}
+        queue at the back of each arm that vehicles are still to enter (`_queues`)."""
+        origins, pos, out, arms = self.origins, obs.route_pos, {}, {}
         for i in sorted(driving, key=pos.__getitem__, reverse=True):
-            arm = origins[i]
-            if arm in last:
-                out[i] = last[arm]
-            last[arm] = i
+            on_arm = arms.setdefault(origins[i], [])
+            if on_arm:
+                out[i] = on_arm[-1]
+            on_arm.append(i)
         self._followed = set(out.values()) if self.cfg.early_offers else set()  # only early offers ask
         self._followers = {j: i for i, j in out.items()}
-        self._entrants = entrants = {}
-        if WAITING in obs.status_codes:
-            for j, st in enumerate(obs.status_codes):
-                if st == WAITING and origins[j] in last and last[origins[j]] not in entrants:
-                    entrants[last[origins[j]]] = j
+        self._leader_of = out
+        self._queues(obs, arms)
         return out
 
     # ---- a free vehicle ----------------------------------------------------------------------------
     def _free_accel(self, i: int, a_p: float, leaders: dict[int, int]) -> float:
         lim = self.ctx.accel_limit_mps2
-        leader, entrant = leaders.get(i), self._entrants.get(i)
+        leader = leaders.get(i)
         stop_max = self._stop_bound(i, self._line(i))
         lead_ok = leader is None or self._behind_one(i, leader, a_p)
-        room = self._room_behind(i, entrant)
-        low_ok = room is None or room(a_p)
+        room, queued = self._room_behind(i)
         front_free = leader is None or self.tubes[leader] is not None or self._gone_in(leader)
         if (self.cfg.early_offers and front_free and i not in self._followed and self._offering()
                 and self._step >= self.next_commit[i] and self._fits(i, self._accelerating_tube(i)) is None):
             self.next_commit[i] = self._step + self.retry_steps
             if self._offer(i):  # it would have to wait: the earliest free profile, from here
                 return self._committed_accel(i, a_p)
-        if a_p <= stop_max and lead_ok and low_ok:
+        low_ok = a_p <= stop_max and lead_ok and (room is None or room(a_p))
+        if low_ok:
             return a_p
         if front_free and a_p > stop_max and self._step >= self.next_commit[i]:
             if self._commit(i):
@@ -330,28 +348,34 @@ class Supervisor:
             self._flag(i)
             return -lim
         a = max(min(a_p, upper), -lim)
-        if room is not None and not (low_ok if a == a_p else room(a)):
+        if room is not None and not room(a):
             top = min(stop_max, lim)  # raised, if need be, as far as the line and the leader allow
             if leader is not None and top >= -lim:
                 top = self._leader_bound(i, leader, top)
             low = _smallest(room, a, top) if top >= a else None
-            if low is None:
-                if entrant is not None:
-                    self._flag(i)  # the vehicles ahead come first; it leaves the one behind what room it can
-                return max(a, min(top, lim))
-            a = low
+            if low is not None:
+                return low
+            if queued and front_free and self._step >= self.next_commit[i]:
+                if self._commit(i):  # the queue behind needs it beyond where it can stop: it asks for the box
+                    return self._committed_accel(i, a_p)
+                self.next_commit[i] = self._step + self.retry_steps
+            if queued:
+                self._flag(i)  # the vehicles ahead come first; it leaves the ones behind what room it can
+            return max(a, min(top, lim))
         return a
 
-    def _room_behind(self, i: int, entrant: int | None):
-        """What i must leave the vehicle behind it, as a test of its acceleration: room for the entrant
-        still to come onto its arm, or, for a follower the filter found no safe action for last step (its
-        invariant already broken), room to stop behind i braking from the next step; None if neither."""
-        if entrant is not None:
-            return lambda a: self._ahead_of_entrant(i, entrant, a)
+    def _room_behind(self, i: int):
+        """What i must leave the vehicles behind it, as a test of its acceleration, and whether that is its
+        queue's: room for the entrants still to come onto its arm (`_queue_room`), or, for a follower the
+        filter found no safe action for last step (its invariant already broken), room to stop behind i
+        braking from the next step; None if neither."""
+        queue = self._queue_of.get(i)
+        if queue is not None:
+            return (lambda a: self._queue_room(i, queue, a)), True
         f = self._followers.get(i)
         if f is None or f not in self._was_flagged or self.tubes[f] is not None:
-            return None
-        return lambda a: self._room_for_follower(i, f, a)
+            return None, False
+        return (lambda a: self._room_for_follower(i, f, a)), False
 
     def _room_for_follower(self, i: int, f: int, a: float) -> bool:
         """After this step at a (slowest noise), f braking at the limit from its next step (fastest noise)
@@ -384,6 +408,8 @@ class Supervisor:
         another vehicle's independent stop of that spread (the pair's spacing, `_pair_clear`)."""
         ctx, u = self.ctx, self.ctx.speed_noise
         b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        if u <= 0:
+            return stop_distance_m(v, b, dt, 1.0)
         sigma = brake_spread_m(v, b, dt, u)
         if other_sigma_m > 0:
             sigma = math.hypot(sigma, other_sigma_m)
@@ -564,48 +590,215 @@ class Supervisor:
         ok = self._behind(i, j, fine)
         return float(fine[len(ok) - 1 - int(np.argmax(ok[::-1]))])
 
-    def _ahead_of_entrant(self, i: int, e: int, a: float) -> bool:
-        """After this step i can still be where entrant e, entering at its speed, can stop behind it
-        however hard i brakes from then on: at e's entry (known in single interactions; continuous flow
-        lets it in once i has passed the entry gate) i's least stop is a spacing beyond e's longest
-        stop, and i is a spacing beyond the entry. Until then i may get there at full acceleration, held
-        back where it could no longer stop before its line (`_go_keeping_line`). Both brake at the limit,
-        so the closest they come is where e enters or where they stop."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        s1, v1 = self._one_step(i, a, -u)
-        v_e = ctx.scenario.vehicles[e].entry_speed_mps
-        need_stop = ctx.entry_pos_m + self._stop_far(v_e) + self.spacing_m
-        if s1 + self._stop_near(v1) >= need_stop and s1 >= ctx.entry_pos_m + self.spacing_m:
-            return True  # going on only moves both further
-        if ctx.continuous:
-            later = self._go_keeping_line(i, s1, v1, lambda p, k: p >= ctx.entry_gate_m)
-        else:
-            later = self._go_keeping_line(i, s1, v1, lambda p, k: k >= self.entry_steps[e] - self._step - 1)
-        s_e, v_at_e = later
-        if s_e < ctx.entry_pos_m + self.spacing_m - 1e-9:
-            return False
-        if s_e + self._stop_near(v_at_e) >= need_stop - 1e-9:
-            return True
-        return self._pair_clear(ctx.entry_pos_m, v_e, s_e, v_at_e)  # e braking from its entry
+    # ---- the queue at the back of an arm -----------------------------------------------------------------
+    def _queues(self, obs: Observation, arms: dict[str, list[int]]) -> None:
+        """For each arm that vehicles are still to enter: its queue, the free commanded vehicles at its back
+        (front first) behind the vehicle ahead of them (committed or human; none if none), and the entrants,
+        in the order they enter (in continuous flow only the next: the env lets the others in behind it)."""
+        self._queue_of: dict[int, Queue] = {}
+        if WAITING not in obs.status_codes:
+            return
+        waiting: dict[str, list[int]] = {}
+        for j, st in enumerate(obs.status_codes):
+            if st == WAITING:
+                waiting.setdefault(self.origins[j], []).append(j)
+        for arm, entrants in waiting.items():
+            on_arm = arms.get(arm, [])
+            k = len(on_arm)
+            while k and self.tubes[on_arm[k - 1]] is None and not self.human[on_arm[k - 1]]:
+                k -= 1
+            if k == len(on_arm):
+                continue  # nothing at the back of the arm to make room
+            entrants = entrants[:1] if self.ctx.continuous else sorted(entrants, key=self.entry_steps.__getitem__)
+            queue = Queue(on_arm[k:], on_arm[k - 1] if k else None, entrants)
+            for m in queue.members:
+                self._queue_of[m] = queue
 
-    def _go_keeping_line(self, i: int, s: float, v: float, done) -> tuple[float, float]:
-        """Position and speed of i accelerating at the limit, but never faster than it can stop from
-        before its line (fastest noise), until done(position, steps); progress at the slowest noise.
-        Against a line judged from the slower position the speed is, if anything, too high, and that
-        only lowers the least stop it is judged by."""
+    def _queue_room(self, i: int, queue: Queue, a: float) -> bool:
+        """After this step at a (slowest noise) i's queue can still let each of its entrants in
+        (`_lets_in`): the vehicles ahead of i in it as already decided this step, those behind it at the
+        most the filter would let them (`_upper`)."""
+        key = (i, a)
+        if key not in self._room_memo:
+            u, states = self.ctx.speed_noise, []
+            for m in queue.members:
+                acc = a if m == i else self._decided.get(m)
+                states.append(self._one_step(m, self._upper(m) if acc is None else acc, -u))
+            self._room_memo[key] = self._lets_in(queue.entrants, states, [self._line(m) for m in queue.members],
+                                                 self._step + 1, self._lead_track(queue.lead))
+        return self._room_memo[key]
+
+    def _queue_clear(self, i: int, tube: Tube) -> bool:
+        """With i, the front of its queue, committed to `tube`, the rest of the queue can still let each of
+        its entrants in, from where they are now."""
+        queue = self._queue_of.get(i)
+        if queue is None:
+            return True
+        rest = [m for m in queue.members if m != i]
+        states = [(self._obs.route_pos[m], self._obs.speed[m]) for m in rest]
+        return self._lets_in(queue.entrants, states, [self._line(m) for m in rest], self._step,
+                             self._lead_track(i, tube))
+
+    def _upper(self, m: int) -> float:
+        """The most the filter lets free m accelerate this step: it can stop before its line and behind its
+        leader (at least braking at the limit)."""
+        if m not in self._uppers:
+            lim, leader = self.ctx.accel_limit_mps2, self._leader_of.get(m)
+            a = min(self._stop_bound(m, self._line(m)), lim)
+            if leader is not None and a >= -lim:
+                a = self._leader_bound(m, leader, a)
+            self._uppers[m] = _carried_out(self._obs.speed[m], max(a, -lim), self.ctx.dt_s, self.ctx.v_max_mps)
+        return self._uppers[m]
+
+    def _lead_track(self, j: int | None, tube: Tube | None = None) -> tuple[int, list[float], list[float]] | None:
+        """What the vehicle j ahead of a queue leaves it, from this step on: where j is at the least, less a
+        spacing, and the least speed that position moves on at from then while j's rear is on the arm
+        (inf once it is off) [m, m/s]. From a committed j's slow edge (or `tube`'s); a human, or a committed
+        vehicle its tube has left, may stop where it can at the least, so it is held there. None: no j."""
+        if j is None:
+            return None
+        if tube is None and j in self._tracks:
+            return self._tracks[j]
+        track_of = tube or self.tubes[j]
+        if track_of is not None and self._step - track_of.start < len(track_of.lo):
+            if track_of.track is None:
+                track_of.track = self._track_of_tube(track_of, self.box_entry[j])
+            track = track_of.track
+        else:
+            track = (self._step, [self._least_ends(j)[1] - self.spacing_m], [0.0])
+        if tube is None:
+            self._tracks[j] = track
+        return track
+
+    def _track_of_tube(self, tube: Tube, box_entry_m: float) -> tuple[int, list[float], list[float]]:
+        """`_lead_track` of a tube's slow edge, for all its steps: the suffix least of its speed while the
+        vehicle's rear is on the arm."""
+        lo = tube.lo
+        on_arm = int(np.searchsorted(lo - self.ctx.vehicle_length_m, box_entry_m, side="left"))
+        wall = np.full(len(lo) + 1, math.inf)
+        wall[:on_arm] = lo[:on_arm] - self.spacing_m
+        speeds = np.append(np.diff(lo[:on_arm + 1]) / self.ctx.dt_s, math.inf)[:max(on_arm, 1)]
+        least = np.full(len(wall), math.inf)
+        least[:len(speeds)] = np.minimum.accumulate(speeds[::-1])[::-1]
+        return tube.start, wall.tolist(), least.tolist()
+
+    def _lets_in(self, entrants: list[int], states: list[tuple[float, float]], lines: list[float], t: int,
+                 lead) -> bool:
+        """Whether a queue at `states` (positions, speeds) at step t lets each of `entrants` in: its vehicles
+        accelerating at the limit as far as each can while able to stop before its line and behind the
+        one ahead (`_queue_step`), every entrant can, at its entry, stop a spacing behind where the last of
+        them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow enters
+        once the last vehicle has passed the entry gate; one that never could just waits."""
         ctx, u = self.ctx, self.ctx.speed_noise
-        dt, vmax = ctx.dt_s, ctx.v_max_mps
-        line, bd, nominal, k = self._line(i), ctx.accel_limit_mps2 * dt, v / (1.0 - u), 0
-        while not done(s, k) and k < 100_000:
-            k += 1
-            want, room = min(nominal + bd, vmax), line - s
-            fast = min(want * (1.0 + u), vmax)
-            if room < self.far_room_m and fast * dt + self._stop_far(fast) > room + 1e-9:  # the line binds
-                want = min(want, max(self._max_speed_within(room), 0.0) / (1.0 + u))
-            nominal = max(want, nominal - bd, 0.0)
-            v = min(nominal * (1.0 - u), vmax)
-            s += v * dt
-        return s, v
+        s = [x[0] for x in states]
+        nominal = [x[1] / (1.0 - u) for x in states]
+        if s and len(entrants) == 1 and self._admits(s, nominal, entrants[0], lead, t):
+            return True  # braking from here the queue already leaves room, and going on only adds to it
+        lines, pending = list(lines), list(entrants)
+        for _ in range(100_000):
+            if not pending:
+                return True
+            e = pending[0]
+            due = (s[-1] if s else _track_at(lead, t)[0] + self.spacing_m) >= ctx.entry_gate_m if ctx.continuous \
+                else t >= self.entry_steps[e]
+            if due:
+                if not self._admits(s, nominal, e, lead, t):
+                    return False
+                pending.pop(0)
+                if self.human[e]:
+                    return True  # what comes in behind a human driver is its to answer
+                s.append(ctx.entry_pos_m)
+                nominal.append(ctx.scenario.vehicles[e].entry_speed_mps)
+                lines.append(self._line(e))
+                continue
+            moved = self._queue_step(s, nominal, lines, lead, t)
+            t += 1
+            if not moved and (lead is None or t + 1 - lead[0] >= len(lead[1]) - 1):  # nothing more will move
+                if ctx.continuous:
+                    return True
+                t = max(t, self.entry_steps[e])
+        return False
+
+    def _queue_step(self, s: list[float], nominal: list[float], lines: list[float], lead, t: int) -> bool:
+        """One step of `_lets_in`'s queue, in place: each vehicle accelerates at the limit, lowered so
+        that at the fastest noise it can still stop before its line and behind where the one ahead can be
+        at the least (the lead's track for the first); progress at the slowest noise. Whether any moved."""
+        u, dt, vmax, far, gap = self.ctx.speed_noise, self._dt, self._vmax, self.far_room_m, self.spacing_m
+        bd, up, down = self.ctx.accel_limit_mps2 * dt, 1.0 + u, 1.0 - u
+        a_s = a_v = None
+        moved = False
+        for k, pos in enumerate(s):
+            was = nominal[k]
+            want, room = min(was + bd, vmax), lines[k] - pos
+            if room < far:
+                want = self._within(want, room)
+            if a_s is not None:  # behind the one ahead's braking future, from where it was
+                first = a_s + max(a_v - bd, 0.0) * down * dt - gap
+                want = min(want, max(first - pos, 0.0) / dt / up)
+                room = a_s + self._stop_near(a_v) - gap - pos
+                if room < far:
+                    want = self._within(want, room)
+            elif lead is not None:
+                want = self._behind_track(want, pos, _track_at(lead, t + 1))
+            a_s, a_v = pos, min(was * down, vmax)
+            now = max(want, was - bd, 0.0)
+            moved |= now > 0.0 or now != was
+            nominal[k] = now
+            s[k] = pos + min(now * down, vmax) * dt
+        return moved
+
+    def _within(self, want: float, room_m: float) -> float:
+        """A nominal speed `want`, lowered where need be so that the fastest next speed stops within room_m."""
+        u, dt, vmax = self.ctx.speed_noise, self._dt, self._vmax
+        fast = min(want * (1.0 + u), vmax)
+        if room_m < self.far_room_m and fast * dt + self._stop_far(fast) > room_m + 1e-9:
+            want = min(want, max(self._max_speed_within(room_m), 0.0) / (1.0 + u))
+        return want
+
+    def _behind_track(self, want: float, pos: float, at: tuple[float, float]) -> float:
+        """`want` lowered so that the next step stays behind a lead's track, and braking from there stops
+        behind it as it moves on at its least speed (the stop of the speed in excess of that)."""
+        wall, least = at
+        if wall == math.inf:
+            return want
+        u, dt = self.ctx.speed_noise, self._dt
+        want = min(want, max(wall - pos, 0.0) / dt / (1.0 + u))
+        if want * (1.0 + u) > least:
+            excess = self._within(want - least / (1.0 + u), wall - pos - least * dt)
+            want = min(want, excess + least / (1.0 + u))
+        return want
+
+    def _admits(self, s: list[float], nominal: list[float], e: int, lead, t: int) -> bool:
+        """Entrant e, entering at step t at its speed, can stop a spacing behind where the last of the
+        queue can stop at the least (or, noise apart, by the spread of their difference, `_pair_clear`),
+        and the last is a spacing beyond the entry; with no queue, behind the lead's track."""
+        ctx, u = self.ctx, self.ctx.speed_noise
+        entry, v_e = ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps
+        if not s:
+            wall, least = _track_at(lead, t) if lead is not None else (math.inf, 0.0)
+            return wall == math.inf or (entry <= wall + 1e-9
+                                        and entry + self._stop_far(max(v_e - least, 0.0)) <= wall + 1e-9)
+        s_l, v_l = s[-1], min(nominal[-1] * (1.0 - u), ctx.v_max_mps)
+        if s_l < entry + self.spacing_m - 1e-9:
+            return False
+        if s_l + self._stop_near(v_l) >= entry + self._stop_far(v_e) + self.spacing_m - 1e-9:
+            return True
+        return self._pair_clear(entry, v_e, s_l, v_l)
+
+    def _assert_queues(self) -> None:
+        """Test mode, without noise (where `_lets_in` is exact): every queue not already counted infeasible
+        can let its entrants in from where it is. Not behind a human driver, who may brake to a stop
+        anywhere (its hardest braking bounds it), which the vehicles entering behind it cannot answer."""
+        if self.ctx.speed_noise > 0:
+            return
+        for queue in {id(q): q for q in self._queue_of.values()}.values():
+            if any(m in self._was_flagged for m in queue.members) or queue.lead is not None and self.human[queue.lead]:
+                continue
+            states = [(self._obs.route_pos[m], self._obs.speed[m]) for m in queue.members]
+            lines = [self._line(m) for m in queue.members]
+            if not self._lets_in(queue.entrants, states, lines, self._step, self._lead_track(queue.lead)):
+                raise InvariantError(f"step {self._step}: the queue {queue.members} cannot let "
+                                     f"{queue.entrants} in")
 
     # ---- a committed vehicle ---------------------------------------------------------------------------
     def _committed_accel(self, i: int, a_p: float) -> float:
@@ -787,7 +980,8 @@ class Supervisor:
             free = self._free_rows(i, pos)
             for w, p in zip(speeds[free], pos[free]):
                 last = int(np.searchsorted(p, route.length_m, side="right")) + 1
-                if self._clear_for_entrant(i, p[:last]) and self._take(i, self._profile_tube(i, p[:last], w[:last])):
+                tube = self._profile_tube(i, p[:last], w[:last])
+                if self._queue_clear(i, tube) and self._take(i, tube):
                     return True
         return False
 
@@ -814,25 +1008,6 @@ class Supervisor:
         lo_speed = np.concatenate((speed[:c + 1], np.full(pause, speed[c]), speed[c + 1:]))
         return Tube(self._step, pos, lo, lo_speed, offered=True)
 
-    def _clear_for_entrant(self, i: int, profile: np.ndarray) -> bool:
-        """The next vehicle to enter i's arm behind it (at its scenario time, or in continuous flow once
-        i has passed the entry gate) can stop a spacing behind the profile braking at the limit from its
-        entry. A free i was kept able to get that far ahead by accelerating; a slow profile gives that up."""
-        e, ctx = self._entrants.get(i), self.ctx
-        if e is None:
-            return True
-        if ctx.continuous:
-            delay = int(np.argmax(profile >= ctx.entry_gate_m)) if profile[-1] >= ctx.entry_gate_m else len(profile)
-        else:
-            delay = max(self.entry_steps[e] - self._step, 0)
-        rest = profile[delay:]
-        if not len(rest):
-            return True
-        brake = brake_positions(ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps, ctx.accel_limit_mps2,
-                                ctx.dt_s, 1.0)
-        reach = padded(np.concatenate(([ctx.entry_pos_m], brake)), len(rest))[:len(rest)]
-        return bool(np.all(rest - self.spacing_m >= reach - 1e-9))
-
     def _take(self, i: int, tube: Tube) -> bool:
         """Reserve `tube` for i if it `_fits`."""
         fit = self._fits(i, tube)
@@ -841,6 +1016,12 @@ class Supervisor:
         cells, held = fit
         self.tubes[i] = tube
         self.table.reserve(*cells, i)
+        queue = self._queue_of.pop(i, None)
+        if queue is not None:  # its queue now follows its tube
+            queue.members.remove(i)
+            queue.lead = i
+            self._tracks.pop(i, None)
+            self._room_memo.clear()
         if self.humans:
             self.humans.changed()  # the humans behind i now follow its tube
         self.held[i] = held
@@ -980,6 +1161,13 @@ def _carried_out(v: float, a: float, dt: float, v_max: float) -> float:
     that a proposal beyond the speed limit and the limit itself count as the same command."""
     w = v + a * dt
     return a if 0.0 <= w <= v_max else ((v_max if w > 0 else 0.0) - v) / dt
+
+
+def _track_at(track: tuple[int, list[float], list[float]], t: int) -> tuple[float, float]:
+    """A lead's track (`Supervisor._lead_track`) at step t: its wall and least speed (the last after its end)."""
+    start, wall, least = track
+    k = min(max(t - start, 0), len(wall) - 1)
+    return wall[k], least[k]
 
 
 def _lag_m(v: float, a: float, dt: float, v_max: float) -> float:

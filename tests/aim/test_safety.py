@@ -8,11 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from aim.safety import (FilterConfig, Supervisor, brake_spread_m, go_spread_m, next_speed, slow_edge,
+from aim.safety import (FilterConfig, SafetyFilter, Supervisor, brake_spread_m, go_spread_m, next_speed, slow_edge,
                         stop_distance_m)
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
+from sumo_bridge.episode import run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
 from sumo_bridge.types import DRIVING, LEFT, WAITING, Observation
@@ -226,9 +227,22 @@ def test_a_vehicle_braking_ahead_of_an_entrant_is_raised_just_enough_to_leave_it
     blocked(sup)
     obs = observe(0.0, [ctx.entry_pos_m + 15.0, 0.0], [6.0, 0.0], (DRIVING, WAITING))
     accel = sup.correct(obs, np.array([-1.5, 0.0]))[0]
-    room = lambda a: sup._ahead_of_entrant(0, 1, a)
+    room = lambda a: sup._queue_room(0, sup._queue_of[0], a)
     assert not room(-1.5) and accel > -1.5
     assert room(accel) and not room(accel - 1e-3) and sup.stats.infeasible == 0
+
+
+def test_a_vehicle_braking_ahead_of_one_that_must_make_room_for_an_entrant_is_raised_just_enough(world):
+    # a queue of two on the east arm, 42 m and 33 m past the entry at 1 and 2 m/s, and an entrant in 1 s:
+    # braking, the front vehicle would leave the one behind it too little room to get far enough ahead
+    sup, ctx = world([("E", "W"), ("E", "S"), ("E", "N")], entry_times_s=(0.0, 0.0, 1.0))
+    blocked(sup)
+    e = ctx.entry_pos_m
+    obs = observe(0.0, [e + 42.0, e + 33.0, 0.0], [1.0, 2.0, 0.0], (DRIVING, DRIVING, WAITING))
+    accel = sup.correct(obs, np.array([-1.5, -1.5, 0.0]))
+    room = lambda a: sup._queue_room(0, sup._queue_of[0], a)
+    assert sup._queue_of[0].members == [0, 1] and not room(-1.5) and accel[0] > -1.5
+    assert room(accel[0]) and not room(accel[0] - 1e-3) and sup.stats.infeasible == 0
 
 
 @pytest.mark.parametrize("follower_m, restorable", [(27.5, True), (30.0, False)])
@@ -259,7 +273,10 @@ def test_the_room_a_vehicle_can_make_for_an_entrant_is_judged_short_of_its_line(
     line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
     s, v = line - 60.0, 12.0
     sup._step, sup._obs = 0, observe(0.0, [s, 0.0], [v, 0.0], (DRIVING, WAITING))
-    end_s, end_v = sup._go_keeping_line(0, s, v, lambda p, k: k >= 30)
+    pos, nominal = [s], [v]
+    for k in range(30):
+        sup._queue_step(pos, nominal, [line], None, k)
+    end_s, end_v = pos[0], nominal[0] * (1 - noise)
     full_v = min(v + 30 * B * DT, ctx.v_max_mps)
     full_s = s + DT * sum(min(v + k * B * DT, ctx.v_max_mps) for k in range(1, 31)) * (1 - noise)
     assert full_s + sup._stop_far(full_v) > line + 10.0
@@ -321,6 +338,31 @@ class BrakeThenAccelerate:
         return np.full(len(obs.status_codes), -1.5 if phase == 0 else 1.5)
 
 
+class AlwaysBrake:
+    """An adversary: every vehicle brakes at the limit from its entry on."""
+
+    name, drives, junction_type = "always-brake", True, "priority"
+
+    def reset(self, context):
+        pass
+
+    def act(self, obs):
+        return np.full(len(obs.status_codes), -1.5)
+
+
+@pytest.mark.parametrize("vehicles", [3, 5])
+def test_a_queue_on_one_arm_behind_a_controller_that_always_brakes_lets_every_entrant_in(make_env, vehicles):
+    # all on the east arm, 2 s apart: each vehicle braked to a stop as early as it may would leave the ones
+    # still to come too little of the arm; the filter keeps the queue able to let each of them in
+    env = make_env("four_way", max_episode_s=30.0)
+    scenario = Scenario("four_way", tuple(VehicleSpec(2.0 * k, "E", "WSN"[k % 3], 10.0) for k in range(vehicles)))
+    assert run_episode(env, AlwaysBrake(), scenario).metrics["collision"]
+    filtered = run_episode(env, SafetyFilter(AlwaysBrake(), FilterConfig(check_invariant=True)), scenario).metrics
+    assert not filtered["collision_sumo"] and not filtered["collision_geometric"]
+    assert filtered["filter_infeasible"] == 0 and filtered["vehicles_entered"] == vehicles
+    assert filtered["stuck"]  # the inner controller never moves them on; the filter only made room
+
+
 def run_filtered(controller, scenarios, network="four_way", vehicles=5, noise=0.0, flow=False):
     env = EnvConfig(network=network, speed_noise=noise)
     scen = ScenarioConfig(n_vehicles=vehicles)
@@ -351,7 +393,6 @@ def test_the_unfiltered_adversaries_do_collide_on_the_same_scenarios():
 
 def test_brake_then_accelerate_behind_the_filter_with_more_vehicles_and_noise(monkeypatch):
     from experiments import simulate as sim
-    from aim.safety import SafetyFilter
 
     real = sim.make_controller
     made = []
