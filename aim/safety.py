@@ -381,14 +381,18 @@ class Supervisor:
         """After this step at a (slowest noise), f braking at the limit from its next step (fastest noise)
         stops a spacing behind where i, braking from then on, can stop: `_behind_one`'s test of a free
         leader, with i's next state as the leader's."""
-        ctx, u = self.ctx, self.ctx.speed_noise
+        u = self.ctx.speed_noise
         s1, v1 = self._one_step(i, a, -u)
-        s_f, v_f = self._one_step(f, -ctx.accel_limit_mps2, u)
-        if s_f > s1 - self.spacing_m + 1e-9:
+        return self._brakes_behind(*self._one_step(f, -self.ctx.accel_limit_mps2, u), s1, v1)
+
+    def _brakes_behind(self, s_back: float, v_back: float, s_front: float, v_front: float) -> bool:
+        """Braking at the limit from (s_back, v_back) keeps a spacing behind braking from (s_front,
+        v_front): both brake, so the closest they come is now or where they stop (`_pair_clear` under noise)."""
+        if s_back > s_front - self.spacing_m + 1e-9:
             return False
-        if s_f + self._stop_far(v_f) <= s1 + self._stop_near(v1) - self.spacing_m + 1e-9:
+        if s_back + self._stop_far(v_back) <= s_front + self._stop_near(v_front) - self.spacing_m + 1e-9:
             return True
-        return self._pair_clear(s_f, v_f, s1, v1)
+        return self._pair_clear(s_back, v_back, s_front, v_front)
 
     def _flag(self, i: int) -> None:
         self.stats.infeasible += 1
@@ -778,12 +782,7 @@ class Supervisor:
             wall, least = _track_at(lead, t) if lead is not None else (math.inf, 0.0)
             return wall == math.inf or (entry <= wall + 1e-9
                                         and entry + self._stop_far(max(v_e - least, 0.0)) <= wall + 1e-9)
-        s_l, v_l = s[-1], min(nominal[-1] * (1.0 - u), ctx.v_max_mps)
-        if s_l < entry + self.spacing_m - 1e-9:
-            return False
-        if s_l + self._stop_near(v_l) >= entry + self._stop_far(v_e) + self.spacing_m - 1e-9:
-            return True
-        return self._pair_clear(entry, v_e, s_l, v_l)
+        return self._brakes_behind(entry, v_e, s[-1], min(nominal[-1] * (1.0 - u), ctx.v_max_mps))
 
     def _assert_queues(self) -> None:
         """Test mode, without noise (where `_lets_in` is exact): every queue not already counted infeasible
