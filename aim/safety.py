@@ -692,17 +692,18 @@ class Supervisor:
         accelerating at the limit as far as each can while able to stop before its line and behind the
         one ahead (`_queue_step`), every entrant can, at its entry, stop a spacing behind where the last of
         them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow enters
-        once the last vehicle has passed the entry gate; one that never could just waits."""
+        once the last vehicle has passed the entry gate; one that never could just waits. The witness ends
+        as soon as the last entrant would be admitted: from then on the queue only moves away from it."""
         ctx, u = self.ctx, self.ctx.speed_noise
         s = [x[0] for x in states]
         nominal = [x[1] / (1.0 - u) for x in states]
-        if s and len(entrants) == 1 and self._admits(s, nominal, entrants[0], lead, t):
-            return True  # braking from here the queue already leaves room, and going on only adds to it
         lines, pending = list(lines), list(entrants)
         for _ in range(100_000):
             if not pending:
                 return True
             e = pending[0]
+            if s and len(pending) == 1 and self._admits(s, nominal, e, lead, t):
+                return True  # braking from here the queue already leaves the last room; going on only adds to it
             due = (s[-1] if s else _track_at(lead, t)[0] + self.spacing_m) >= ctx.entry_gate_m if ctx.continuous \
                 else t >= self.entry_steps[e]
             if due:

@@ -283,6 +283,26 @@ def test_the_room_a_vehicle_can_make_for_an_entrant_is_judged_short_of_its_line(
     assert end_s + sup._stop_far(end_v) <= line + 1e-6 and end_s > s + 30 * DT * 6.0
 
 
+@pytest.mark.parametrize("entry_s, admitted", [(0.5, False), (8.0, True)])
+def test_a_queue_witness_that_already_leaves_the_last_entrant_room_stops_early_with_the_same_answer(
+        world, monkeypatch, entry_s, admitted):
+    # one vehicle 8 m past the entry at 2 m/s and one more due on its arm: the queue's witness, run step
+    # by step to the entrant's entry, admits it (or not); `_lets_in` gives the same answer, and where it
+    # admits, stops as soon as the entrant would be admitted, well before its entry
+    sup, ctx = world([("N", "S"), ("N", "E")], entry_times_s=(0.0, entry_s))
+    state, line = (ctx.entry_pos_m + 8.0, 2.0), ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    sup._step, sup._obs = 0, observe(0.0, [state[0], 0.0], [state[1], 0.0], (DRIVING, WAITING))
+    pos, nominal, due = [state[0]], [state[1]], sup.entry_steps[1]
+    for t in range(due):
+        sup._queue_step(pos, nominal, [line], None, t)
+    assert sup._admits(pos, nominal, 1, None, due) == admitted
+    steps = []
+    real = Supervisor._queue_step
+    monkeypatch.setattr(Supervisor, "_queue_step", lambda self, *a: steps.append(1) or real(self, *a))
+    assert sup._lets_in([1], [state], [line], 0, None) == admitted
+    assert len(steps) < due / 2 if admitted else len(steps) == due
+
+
 def braking_stops(s, v, u, rng, n):
     """Where n independent runs of braking at the limit from (s, v) stop, executed speeds times 1 + U(-u, u)."""
     s, v = np.full(n, s), np.full(n, v)
