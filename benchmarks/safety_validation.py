@@ -33,6 +33,17 @@ def report(label: str, ep, seconds: float) -> None:
           f"[{seconds:.0f}s]", flush=True)
 
 
+def parse_runs(parser: argparse.ArgumentParser, text: str) -> list[tuple[int, int]]:
+    """`--runs` as (vehicles, scenarios) pairs; a malformed one is a one-line usage error."""
+    try:
+        runs = [(int(v), int(n)) for v, n in (pair.split(":") for pair in text.split(",") if pair)]
+    except ValueError:
+        parser.error(f"--runs must be vehicles:scenarios pairs such as 5:1000,3:300, got '{text}'")
+    if not runs or any(v < 1 or n < 1 for v, n in runs):
+        parser.error(f"--runs needs at least one pair of positive counts, got '{text}'")
+    return runs
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--controller", default="aim")
@@ -46,7 +57,7 @@ def main() -> None:
     p.add_argument("--human-sigma", type=float, default=0.0, help="their driver imperfection")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    runs = [tuple(int(x) for x in pair.split(":")) for pair in args.runs.split(",") if pair]
+    runs = parse_runs(p, args.runs)
     fcfg = FilterConfig(check_invariant=args.check_invariant)
     for network in args.networks.split(","):
         env = EnvConfig(network=network, speed_noise=args.noise)
