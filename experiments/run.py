@@ -3,11 +3,14 @@
 Every stage records the hash of the resolved config it was made from in `stages.json`. A stage whose
 output exists under the same hash is skipped; a changed config makes the stage (and what depends on
 it) again; an interrupted stage resumes (datasets by shard, training by checkpoint) or is redone
-(evaluations: each writes its CSV atomically at the end).
+(evaluations: each writes its CSV atomically at the end). Each stage also records a fingerprint of
+the suite's source it was made with (`code_fingerprint`). An evaluation is keyed by it, so a changed
+controller or filter is evaluated again. A dataset or model made by other code is reused, as it costs
+most to make, and the run says so.
 
 Layout of results/<name>/:
     config.yaml                the resolved experiment config
-    stages.json                stage -> config hash
+    stages.json                stage -> config hash; code:<stage> -> source fingerprint
     dataset/                   the offline dataset (AIM + collision episodes)
     model/                     the Decision Transformer of evaluate.model_share (`--model` accepts it)
     model/bc/                  behaviour cloning on the same data (`--controller bc --model results/<name>/model/bc`)
@@ -19,6 +22,7 @@ Layout of results/<name>/:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import shutil
@@ -45,16 +49,40 @@ def config_hash(obj) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """Hash of the suite's own Python source (aim, sumo_bridge, dt, experiments): what made a stage's output
+    besides its config."""
+    import aim
+    import dt
+    import experiments
+    import sumo_bridge
+
+    digest = hashlib.sha256()
+    for package in (aim, dt, experiments, sumo_bridge):
+        root = Path(package.__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            digest.update(str(path.relative_to(root.parent)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 class Runner:
     def __init__(self, cfg: ExperimentConfig, out: Path, workers: int, progress: bool = True) -> None:
         self.cfg, self.out, self.workers, self.progress = cfg, out, workers, progress
         self.stages_file = out / "stages.json"
         self.stages: dict[str, str] = json.loads(self.stages_file.read_text()) if self.stages_file.is_file() else {}
         self.log: list[str] = []
+        self.code = code_fingerprint()
 
     # ---- bookkeeping -------------------------------------------------------------------------------
     def _done(self, stage: str, key: str, output: Path) -> bool:
-        return self.stages.get(stage) == key and output.exists()
+        done = self.stages.get(stage) == key and output.exists()
+        made_by = self.stages.get(f"code:{stage}")
+        if done and made_by != self.code:
+            self.say(f"{stage}: reused, made by {f'other code ({made_by})' if made_by else 'code not recorded'}; "
+                     f"a fresh --out makes it again with this code ({self.code})")
+        return done
 
     def _start(self, stage: str, key: str, output: Path) -> None:
         """Mark a stage as begun from `key`; what an earlier config left in `output` is removed, what an
@@ -65,6 +93,8 @@ class Runner:
 
     def _record(self, stage: str, key: str) -> None:
         self.stages[stage] = key
+        if not key.startswith("partial:"):
+            self.stages[f"code:{stage}"] = self.code
         write_json_atomic(self.stages, self.stages_file)
 
     def say(self, text: str) -> None:
@@ -141,7 +171,7 @@ class Runner:
     def evaluate(self, ev: Evaluation, pool: ProcessPoolExecutor | None = None) -> pd.DataFrame:
         path = self.out / "episodes" / f"{ev.name}.csv"
         job_fields = {k: v for k, v in dataclasses.asdict(ev.job).items() if k != "model_path"}
-        key = config_hash({"job": job_fields,
+        key = config_hash({"job": job_fields, "code": self.code,
                            "model": self.stages.get(ev.model_stage) if ev.model_stage else None})
         stage = f"episodes/{ev.name}"
         if not self._done(stage, key, path):

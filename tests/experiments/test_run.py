@@ -183,6 +183,28 @@ def test_a_changed_evaluation_reruns_those_evaluations_only(quick, tmp_path):
 
 
 @pytest.mark.slow
+def test_after_a_code_change_the_evaluations_run_again_and_the_reused_dataset_and_model_are_named(quick, tmp_path):
+    # the suite's source copied with one line added to the filter: other code, the same config
+    config, out, plugins = quick
+    tree = tmp_path / "tree"
+    for package in ("aim", "dt", "experiments", "networks", "sumo_bridge"):
+        shutil.copytree(package, tree / package, ignore=shutil.ignore_patterns("__pycache__"))
+    with open(tree / "aim" / "safety.py", "a") as f:
+        f.write("# another version of the filter\n")
+    model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
+    before = json.loads((out / "stages.json").read_text())
+    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet", cwd=tree, pythonpath=plugins)
+    assert done.returncode == 0, done.stderr
+    summary, after = (out / "summary.md").read_text(), json.loads((out / "stages.json").read_text())
+    assert f"dataset: reused, made by other code ({before['code:dataset']})" in summary
+    assert "model: reused, made by other code" in summary and "model: trained on" not in summary
+    assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
+    assert "episodes/test-aim: 3 episodes" in summary and "- episodes/test-dt+filter-collision-" in summary
+    assert after["code:episodes/test-aim"] != before["code:episodes/test-aim"] == before["code:dataset"]
+    assert after["code:dataset"] == before["code:dataset"]  # what was reused keeps the code that made it
+
+
+@pytest.mark.slow
 def test_the_model_of_a_run_drives_simulate(quick_run, tmp_path):
     _, out, _ = quick_run
     done = intersect("simulate", "--controller", "dt", "--model", str(out / "model"), "--scenarios", "2",
