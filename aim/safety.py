@@ -639,9 +639,13 @@ class Supervisor:
         if queue is None:
             return True
         rest = [m for m in queue.members if m != i]
-        states = [(self._obs.route_pos[m], self._obs.speed[m]) for m in rest]
-        return self._lets_in(queue.entrants, states, [self._line(m) for m in rest], self._step,
-                             self._lead_track(i, tube))
+        return self._lets_in_from_here(rest, queue.entrants, self._lead_track(i, tube))
+
+    def _lets_in_from_here(self, members: list[int], entrants: list[int], lead) -> bool:
+        """`_lets_in` of a queue of `members` where they are now."""
+        obs = self._obs
+        states = [(obs.route_pos[m], obs.speed[m]) for m in members]
+        return self._lets_in(entrants, states, [self._line(m) for m in members], self._step, lead)
 
     def _upper(self, m: int) -> float:
         """The most the filter lets free m accelerate this step: it can stop before its line and behind its
@@ -794,9 +798,7 @@ class Supervisor:
         for queue in {id(q): q for q in self._queue_of.values()}.values():
             if any(m in self._was_flagged for m in queue.members) or queue.lead is not None and self.human[queue.lead]:
                 continue
-            states = [(self._obs.route_pos[m], self._obs.speed[m]) for m in queue.members]
-            lines = [self._line(m) for m in queue.members]
-            if not self._lets_in(queue.entrants, states, lines, self._step, self._lead_track(queue.lead)):
+            if not self._lets_in_from_here(queue.members, queue.entrants, self._lead_track(queue.lead)):
                 raise InvariantError(f"step {self._step}: the queue {queue.members} cannot let "
                                      f"{queue.entrants} in")
 

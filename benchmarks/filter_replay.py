@@ -65,8 +65,6 @@ def replay_once(path: str) -> tuple[float, int, int]:
         episodes = pickle.load(f)
     gc.collect()
     gc.freeze()  # the recorded observations are many long-lived objects, as in a worker's settled heap
-    for ctx, _ in episodes:  # warm up: the nets' tile coverage
-        safety.Supervisor().reset(ctx)
     seconds, calls, differ = 0.0, 0, 0
     for ctx, recorded in episodes:
         sup = safety.Supervisor()

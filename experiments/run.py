@@ -78,10 +78,10 @@ class Runner:
     # ---- bookkeeping -------------------------------------------------------------------------------
     def _done(self, stage: str, key: str, output: Path) -> bool:
         done = self.stages.get(stage) == key and output.exists()
-        made_by = self.stages.get(f"code:{stage}")
+        made_by = self.stages.get(f"code:{stage}", "not recorded")
         if done and made_by != self.code:
-            self.say(f"{stage}: reused, made by {f'other code ({made_by})' if made_by else 'code not recorded'}; "
-                     f"a fresh --out makes it again with this code ({self.code})")
+            self.say(f"{stage}: reused, made by other code ({made_by}); a fresh --out makes it again with "
+                     f"this code ({self.code})")
         return done
 
     def _start(self, stage: str, key: str, output: Path) -> None:
