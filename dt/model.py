@@ -110,12 +110,25 @@ DROPOUT_BITS = 15
 """Random bits per dropout decision (p is rounded to a multiple of 2^-15)."""
 
 
-def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+def dropout(x: torch.Tensor, p: float, training: bool, fused: bool = False) -> torch.Tensor:
     """Inverted dropout: each element kept with probability 1 - p and scaled by 1 / (1 - p), as
-    F.dropout does, with the mask of `keep_mask`."""
+    F.dropout does, with the mask of `keep_mask` (with `fused`, F.dropout itself)."""
     if not training or p == 0.0:
         return x
+    if fused:
+        return F.dropout(x, p, training=True)
     return torch.where(keep_mask(x.shape, p, x.device), x, 0.0) * (1.0 / (1.0 - p))
+
+
+def use_fused_kernels(model: nn.Module, on: bool = True) -> nn.Module:
+    """Train with torch's own dropout kernels: F.dropout, and the attention through
+    scaled_dot_product_attention with its dropout_p (on CUDA a fused kernel that never forms the
+    weights). `keep_mask`'s trick pays only on a CPU, whose generator draws one number at a time;
+    `dt.train` turns these on for a CUDA device, and a test runs them on the CPU."""
+    for m in model.modules():
+        if isinstance(m, (SelfAttention, Block, DecisionTransformer)):
+            m.fused = on
+    return model
 
 
 def keep_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
@@ -141,6 +154,9 @@ def window_mask(n_steps: int, k: int, device: torch.device | None = None) -> tor
 
 
 class SelfAttention(nn.Module):
+    fused = False
+    """Dropout by torch's kernels (`use_fused_kernels`)."""
+
     def __init__(self, n_embd: int, n_head: int, p_drop: float) -> None:
         super().__init__()
         self.n_head = n_head
@@ -153,16 +169,17 @@ class SelfAttention(nn.Module):
         b, t, c = x.shape
         q, k, v = self.qkv(x).split(c, dim=2)
         q, k, v = (z.view(b, t, self.n_head, c // self.n_head).transpose(1, 2) for z in (q, k, v))  # (B, nh, T, hs)
-        if self.training and self.p_drop > 0:  # dropout on the attention weights: formed explicitly
+        if self.training and self.p_drop > 0 and not self.fused:  # dropout on the weights: formed explicitly
             att = (q * (1.0 / (k.shape[-1] ** 0.5))) @ k.transpose(-2, -1)  # (B, nh, T, T)
             allowed = torch.ones(t, t, dtype=torch.bool, device=x.device).tril() if mask is None else mask
             att = att.masked_fill(~allowed, float("-inf")).softmax(dim=-1)
             # dropout's 1 / (1 - p) applied to the (T/hs times smaller) output instead of the weights
             y = (torch.where(keep_mask(att.shape, self.p_drop, x.device), att, 0.0) @ v) * (1.0 / (1.0 - self.p_drop))
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=mask is None,
+                                               dropout_p=self.p_drop if self.training else 0.0)
         y = y.transpose(1, 2).contiguous().view(b, t, c)  # (B, T, C)
-        return dropout(self.proj(y), self.p_drop, self.training)
+        return dropout(self.proj(y), self.p_drop, self.training, self.fused)
 
     def step(self, x: torch.Tensor, mask: torch.Tensor, keys_t: torch.Tensor, values: torch.Tensor,
              rows: torch.Tensor, pos: torch.Tensor, every_row: bool, last_only: bool) -> torch.Tensor:
@@ -203,6 +220,8 @@ class HumanFlags(nn.Module):
 class Block(nn.Module):
     """Pre-LayerNorm transformer block, as in GPT-2."""
 
+    fused = False
+
     def __init__(self, n_embd: int, n_head: int, p_drop: float) -> None:
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(n_embd), nn.LayerNorm(n_embd)
@@ -212,7 +231,7 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         x = x + self.attn(self.ln1(x), mask)
-        return x + dropout(self.out(F.gelu(self.fc(self.ln2(x)))), self.p_drop, self.training)
+        return x + dropout(self.out(F.gelu(self.fc(self.ln2(x)))), self.p_drop, self.training, self.fused)
 
     def step(self, x: torch.Tensor, mask: torch.Tensor, keys_t: torch.Tensor, values: torch.Tensor,
              rows: torch.Tensor, pos: torch.Tensor, every_row: bool, last_only: bool) -> torch.Tensor:
@@ -224,6 +243,8 @@ class Block(nn.Module):
 
 
 class DecisionTransformer(nn.Module):
+    fused = False
+
     def __init__(self, cfg: DTConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -297,7 +318,7 @@ class DecisionTransformer(nn.Module):
         state_emb, vehicles = self._encode_states(states)
         tokens = torch.stack([self.embed_return(returns) + time_emb, state_emb + time_emb,
                               self.embed_action(actions) + time_emb], dim=2)  # (B, L, 3, C)
-        x = dropout(self.embed_ln(tokens.reshape(b, 3 * n, -1)), self.cfg.dropout, self.training)
+        x = dropout(self.embed_ln(tokens.reshape(b, 3 * n, -1)), self.cfg.dropout, self.training, self.fused)
         mask = window_mask(n, self.cfg.context_k, x.device)
         for block in self.blocks:
             x = block(x, mask)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from tqdm import tqdm
 
 from dt.dataset import Dataset
 from dt.model import (DT_KIND, HUMAN_WEIGHTS, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features,
-                      with_humans)
+                      use_fused_kernels, with_humans)
 from sumo_bridge.errors import ConfigError, SimulationError
 
 
@@ -151,17 +152,50 @@ def batch_tensors(batch: dict, norm: Normaliser, device: torch.device,
     """Model inputs and the loss weights of a batch of windows: 0 for padding, for slots not driving and
     for human drivers (their recorded command moved nothing), `change_weight` where the action changes
     from the step before (within the window), else 1."""
-    states = with_humans(norm.states(features(batch)), torch.from_numpy(batch["humans"])).to(device)
-    returns = torch.from_numpy(batch["rtg"]).unsqueeze(-1).to(device) / norm.return_scale
-    actions = torch.from_numpy(batch["actions"]).to(device)
-    timesteps = torch.from_numpy(batch["timesteps"]).long().to(device)
+    states = to_device(with_humans(norm.states(features(batch)), torch.from_numpy(batch["humans"])), device)
+    returns = to_device(torch.from_numpy(batch["rtg"]).unsqueeze(-1), device) / norm.return_scale
+    actions = to_device(torch.from_numpy(batch["actions"]), device)
+    timesteps = to_device(torch.from_numpy(batch["timesteps"]).long(), device)
     driving = torch.from_numpy((batch["status"] == 1) & (batch["humans"] == 0)).to(torch.float32)
     mask = driving * torch.from_numpy(batch["mask"]).unsqueeze(-1)
     if change_weight != 1.0:
         changed = torch.zeros_like(mask, dtype=torch.bool)
         changed[:, 1:] = (actions[:, 1:] - actions[:, :-1]).abs().cpu() > 0.3
         mask = mask * torch.where(changed, change_weight, 1.0)
-    return returns, states, actions, timesteps, mask.to(device)
+    return returns, states, actions, timesteps, to_device(mask, device)
+
+
+def to_device(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A batch tensor on `device`: on CUDA copied from pinned memory while the host goes on."""
+    if device.type == "cuda":
+        return t.pin_memory().to(device, non_blocking=True)
+    return t.to(device)
+
+
+def for_training(model: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    """The model on `device`; on CUDA with torch's own dropout kernels and fused attention
+    (`dt.model.use_fused_kernels`), on a CPU with `keep_mask`'s cheaper masks."""
+    return use_fused_kernels(model.to(device), device.type == "cuda")
+
+
+class StepClock:
+    """Says once, at the start of training, the measured time of a step: the mean of the `timed`
+    steps after the first (which pays for allocations and kernel choices)."""
+
+    def __init__(self, device: torch.device, precision: str, say=None, timed: int = 5) -> None:
+        self.device, self.precision, self.say, self.timed = device, precision, say, timed
+        self.steps, self.start = 0, 0.0
+
+    def tick(self) -> None:
+        """After each step (its loss read back, so the device has finished it)."""
+        self.steps += 1
+        if self.steps == 1:
+            self.start = time.perf_counter()
+        elif self.steps == self.timed + 1 and self.say is not None:
+            per_step = (time.perf_counter() - self.start) / self.timed
+            kind = "bf16" if uses_bf16(self.device, self.precision) else "fp32"
+            self.say(f"train: {per_step:.3f} s per step on {self.device.type} ({kind}), measured over "
+                     f"{self.timed} steps")
 
 
 def window_steps(model_cfg: DTConfig, cfg: TrainConfig) -> int:
@@ -314,7 +348,7 @@ def train(model_cfg: DTConfig | BCConfig, cfg: TrainConfig, data_dir: Path, out:
     device = pick_device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = build_model(model_cfg).to(device)
+    model = for_training(build_model(model_cfg), device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     # linear warm-up, then constant: `_check_longer` relies on a schedule that does not know the total
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(1, cfg.warmup_steps)))
@@ -344,10 +378,12 @@ def train(model_cfg: DTConfig | BCConfig, cfg: TrainConfig, data_dir: Path, out:
     total = cfg.iterations * cfg.steps_per_iteration
     bar = tqdm(total=total, initial=start_iteration * cfg.steps_per_iteration, unit="step",
                disable=None if progress else True, desc="train")
+    clock = StepClock(device, cfg.precision, (lambda text: print(text, flush=True)) if progress else None)
     model.train()
     for iteration in range(start_iteration, cfg.iterations):
         for _ in range(cfg.steps_per_iteration):
             loss = train_step(model, opt, data.windows(steps, cfg.batch_size, rng), norm, device, cfg, autocast)
+            clock.tick()
             sched.step()
             losses.append((len(losses) + 1, iteration, loss, float(sched.get_last_lr()[0])))
             bar.update(1)
@@ -400,6 +436,7 @@ def fine_tune(out: Path, sample, steps: int, learning_rate: float, cfg: TrainCon
     ck = out / "checkpoint"
     device = pick_device(cfg.device)
     model, norm, info = load_model(out, device)
+    for_training(model, device)
     losses = read_losses(ck)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)

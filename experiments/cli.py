@@ -13,6 +13,7 @@ import pandas as pd
 from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
 from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
 from experiments.generate import generate
+from experiments.process import BACKENDS
 from experiments.outputs import output_folder
 from experiments.registry import BASELINES, LEARNED, known_names, make_controller, traits
 from experiments.simulate import SimulateJob, default_workers, simulate, simulate_to, worker_pool, write_csv_atomic
@@ -56,13 +57,21 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=int, default=100, help="number of scenarios")
     p.add_argument("--seed", type=int, default=0, help="scenario seed")
     p.add_argument("--stream", default="test", help="scenario stream: 'test' (default), 'train' or 'validation'")
-    p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    _workers(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--human-share", type=_finite, default=0.0,
                    help="probability that a vehicle is human-driven: SUMO's driver model moves it (default 0)")
     p.add_argument("--human-sigma", type=_finite, default=0.0,
                    help="driver imperfection of the human-driven vehicles, SUMO's sigma (default 0; SUMO's own 0.5)")
+
+
+def _workers(p: argparse.ArgumentParser, what: str = "SUMO worker processes") -> None:
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"{what} (default: all cores; with --backend ray, the cluster's CPUs)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="where the workers run: 'local' processes (default) or a Ray cluster ('ray': RAY_ADDRESS, "
+                        "else a local Ray instance; the ray extra)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,15 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--config", type=Path, required=True, help="experiment YAML file")
     gen.add_argument("--episodes", type=int, default=None, help="total episodes (keeps the collision share)")
     gen.add_argument("--out", type=Path, default=None, help="dataset folder (default: the config's)")
-    gen.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    _workers(gen)
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr = sub.add_parser("train", help="train the Decision Transformer (or with --bc behaviour cloning) of an "
                                       "experiment file")
     tr.add_argument("--config", type=Path, required=True, help="experiment YAML file")
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
-    tr.add_argument("--workers", type=int, default=None,
-                    help="SUMO worker processes for DAgger rollouts (default: all cores)")
+    _workers(tr, "SUMO worker processes for selection and DAgger rollouts")
     tr.add_argument("--bc", action="store_true",
                     help="train the behaviour-cloning MLP of the bc: section with the train: section instead")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -117,19 +125,28 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run an experiment file end to end: generate, train, evaluate, report")
     run.add_argument("config", type=Path, help="experiment YAML file, e.g. experiments/quick.yaml")
     run.add_argument("--out", type=Path, default=None, help="results folder (default: results/<experiment name>)")
-    run.add_argument("--workers", type=int, default=None, help="SUMO worker processes (default: all cores)")
+    _workers(run)
     run.add_argument("--quiet", action="store_true", help="no progress output, only the summary")
     return parser
 
 
-def workers_for(requested: int | None) -> int:
-    """The worker processes of a command: all cores by default; more than the cores is allowed (each
-    pool starts only as many as it has work for) but said, since each runs a SUMO of its own."""
+def pool_for(args: argparse.Namespace, configured: str = "local"):
+    """The command's worker pool: `--backend` (default: the experiment file's `backend:`) with `--workers`."""
+    backend = args.backend or configured
+    return worker_pool(workers_for(args.workers, backend), backend)
+
+
+def workers_for(requested: int | None, backend: str = "local") -> int | None:
+    """The worker processes of a command: on this machine all cores by default; more than the cores is
+    allowed (each pool starts only as many as it has work for) but said, since each runs a SUMO of its
+    own. On Ray the pool sizes itself to the cluster (None)."""
+    if requested is not None and requested < 1:
+        raise ConfigError(f"--workers must be >= 1, got {requested}")
+    if backend != "local":
+        return requested
     cores = default_workers()
     if requested is None:
         return cores
-    if requested < 1:
-        raise ConfigError(f"--workers must be >= 1, got {requested}")
     if requested > cores:
         print(f"intersect: warning: --workers {requested} is more than the {cores} cores here; the extra "
               f"SUMO processes only compete for them", file=sys.stderr)
@@ -164,21 +181,19 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.net_file is not None and not Path(args.net_file).is_file():
         raise ConfigError(f"net file not found: {args.net_file}")
     job = _job(args, args.network, args.controller, args.trajectories, args.net_file, args.model)
-    workers = workers_for(args.workers)
-    with output_folder(args.out) as out:
-        written = simulate_to(job, out, workers, progress=not args.no_progress)
+    with output_folder(args.out) as out, pool_for(args) as pool:
+        written = simulate_to(job, out, progress=not args.no_progress, pool=pool)
     print(format_table(summary_table(pd.read_csv(written, usecols=list(SUMMARY_COLUMNS)))))
 
 
 def cmd_baselines(args: argparse.Namespace) -> None:
     _validate(args)
-    workers = workers_for(args.workers)
     left_out = [c for c in BASELINES if args.human_share > 0 and not traits(c).human_drivers]
     jobs = [_job(args, network, controller) for network in NETWORKS for controller in BASELINES
             if controller not in left_out]
     with output_folder(args.out) as out:
-        with worker_pool(workers) as pool:
-            frames = [simulate(job, workers, progress=not args.no_progress, pool=pool)[0] for job in jobs]
+        with pool_for(args) as pool:
+            frames = [simulate(job, progress=not args.no_progress, pool=pool)[0] for job in jobs]
         episodes = pd.concat(frames, ignore_index=True)
         table = summary_table(episodes)
         write_csv_atomic(episodes, out / "episodes.csv")
@@ -191,12 +206,11 @@ def cmd_baselines(args: argparse.Namespace) -> None:
 
 def cmd_generate(args: argparse.Namespace) -> None:
     cfg = load_experiment(args.config)
-    workers = workers_for(args.workers)
     out = args.out if args.out is not None else Path(cfg.dataset.out_dir)
     episode_counts(cfg, args.episodes)  # a count out of range: refused before the folder is touched
     start = time.perf_counter()
-    with output_folder(out):
-        manifest = generate(cfg, out, args.episodes, workers, progress=not args.no_progress)
+    with output_folder(out), pool_for(args, cfg.backend) as pool:
+        manifest = generate(cfg, out, args.episodes, progress=not args.no_progress, pool=pool)
     seconds = time.perf_counter() - start
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     counts = manifest["episodes"]
@@ -214,17 +228,17 @@ def cmd_train(args: argparse.Namespace) -> None:
     from experiments.dagger import train_with_dagger
 
     cfg = load_experiment(args.config)
-    workers = workers_for(args.workers)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
     start = time.perf_counter()
-    with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out:
+    with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out, \
+            pool_for(args, cfg.backend) as pool:
         if args.bc:  # as `intersect run` trains it: no selection, no DAgger
             info = train(cfg.bc, cfg.train, data, out, {"bc": asdict(cfg.bc), "train": asdict(cfg.train)},
                          progress=not args.no_progress)
         else:
             info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
                                      {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                                     workers=workers, progress=not args.no_progress, selection=cfg.selection)
+                                     progress=not args.no_progress, selection=cfg.selection, pool=pool)
     rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
     where = out / "checkpoint"
     if "selected_iteration" in info:
@@ -260,11 +274,11 @@ def cmd_export(args: argparse.Namespace) -> None:
 def cmd_run(args: argparse.Namespace) -> None:
     from experiments.run import run_experiment
 
-    workers = workers_for(args.workers)
     cfg = load_experiment(args.config)  # validate before anything is made
     check_runnable(cfg)
+    backend = args.backend or cfg.backend
     with output_folder(args.out if args.out is not None else Path("results") / cfg.name) as out:
-        run_experiment(args.config, out, workers, progress=not args.quiet)
+        run_experiment(args.config, out, workers_for(args.workers, backend), progress=not args.quiet, backend=backend)
 
 
 COMMANDS = {"run": cmd_run, "simulate": cmd_simulate, "baselines": cmd_baselines, "generate": cmd_generate,

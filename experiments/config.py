@@ -19,6 +19,7 @@ from aim.manager import AimConfig
 from dt.dataset import MAX_EPISODES
 from aim.safety import FilterConfig
 from experiments.dagger import DaggerConfig
+from experiments.process import BACKENDS
 from experiments.registry import EXPERT, LEARNED_ROWS, TABLE_BASELINES, check_names, traits
 from experiments.selection import SelectionConfig
 from experiments.simulate import MAX_SCENARIOS
@@ -165,8 +166,13 @@ class ExperimentConfig:
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    backend: str = "local"
+    """Where the SUMO workers run: 'local' (this machine's processes) or 'ray' (a Ray cluster, found by
+    RAY_ADDRESS; the `ray` extra). `--backend` overrides it; results do not depend on it."""
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"backend: unknown backend '{self.backend}' (known: {', '.join(BACKENDS)})")
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.name):
             raise ConfigError(f"name must be a plain name (letters, digits, '.', '_', '-'; it names the "
                               f"results folder), got '{self.name}'")

@@ -26,9 +26,10 @@ from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, STEP_ARRAYS, Dat
                         final_arrays, verify_shard, write_json_atomic, write_shard)
 from dt.model import DTConfig
 from dt.train import TrainConfig, fine_tune, train, window_steps
-from experiments.process import process_pool
+from experiments.process import WorkerPool
 from experiments.registry import LABELLER, check_names, make_controller
 from experiments.selection import SelectionConfig, select_model
+from experiments.simulate import given_or_own
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord
 from sumo_bridge.errors import ConfigError
@@ -105,19 +106,32 @@ _TILED: dict[tuple, object] = {}
 """This process's tiled environments (libsumo holds one simulation per process)."""
 
 
-def _collect_chunk(model_path: str, indices: list[int], cfg: DaggerConfig, env: EnvConfig,
-                   scenario: ScenarioConfig, aim: AimConfig) -> ShardData:
+@dataclass(frozen=True)
+class RolloutChunk:
+    """One worker task: the model's rollouts of scenarios `indices`, labelled by the expert."""
+
+    model_path: str
+    indices: tuple[int, ...]
+    cfg: DaggerConfig
+    env: EnvConfig
+    scenario: ScenarioConfig
+    aim: AimConfig
+
+
+def _collect_chunk(task: RolloutChunk) -> ShardData:
     import torch
 
     from sumo_bridge.batch import TiledEnvs, run_batched
 
+    cfg, env = task.cfg, task.env
     torch.set_num_threads(1)
     key = (env, cfg.batch)
     if key not in _TILED or not _TILED[key].session.is_current:
         _TILED.clear()
         _TILED[key] = TiledEnvs(env, cfg.batch)
-    policy = LabelledRollouts(model_path, cfg.expert, aim)
-    scenarios = [make_scenario(env.network, scenario, "rollout", cfg.seed, i, per_combination=True) for i in indices]
+    policy = LabelledRollouts(task.model_path, cfg.expert, task.aim)
+    scenarios = [make_scenario(env.network, task.scenario, "rollout", cfg.seed, i, per_combination=True)
+                 for i in task.indices]
     records = run_batched(_TILED[key], policy, scenarios)
     lim = env.accel_limit_mps2
     labels = [np.clip(np.asarray(policy.labels[r.scenario.index], dtype=float), -lim, lim) for r in records]
@@ -158,22 +172,22 @@ def _concat(parts: list[ShardData]) -> ShardData:
 
 
 def collect(model_path: Path, round_: int, cfg: DaggerConfig, env: EnvConfig, scenario: ScenarioConfig,
-            aim: AimConfig, workers: int) -> ShardData:
+            aim: AimConfig, workers: int, pool: WorkerPool | None = None) -> ShardData:
     """Round `round_`'s rollouts: scenarios round * episodes .. of the 'rollout' stream, in batches of
     `cfg.batch` (fixed, so the shard does not depend on the number of workers)."""
     first = round_ * cfg.episodes
     indices = list(range(first, first + cfg.episodes))
-    chunks = [indices[k:k + cfg.batch] for k in range(0, len(indices), cfg.batch)]
-    args = ([str(model_path)] * len(chunks), chunks, [cfg] * len(chunks), [env] * len(chunks),
-            [scenario] * len(chunks), [aim] * len(chunks))
-    if workers <= 1:
-        return _concat([_collect_chunk(*a) for a in zip(*args)])
-    with process_pool(min(workers, len(chunks))) as pool:
-        return _concat(list(pool.map(_collect_chunk, *args)))
+    tasks = [RolloutChunk(str(model_path), tuple(indices[k:k + cfg.batch]), cfg, env, scenario, aim)
+             for k in range(0, len(indices), cfg.batch)]
+    if pool is None and workers <= 1:
+        return _concat([_collect_chunk(t) for t in tasks])
+    with given_or_own(pool, min(workers, len(tasks))) as pool:
+        return _concat(list(pool.map(_collect_chunk, tasks)))
 
 
 def _rollout_shard(out: Path, path: Path, round_: int, cfg: DaggerConfig, env: EnvConfig,
-                   scenario: ScenarioConfig, aim: AimConfig, workers: int) -> tuple[np.ndarray, str]:
+                   scenario: ScenarioConfig, aim: AimConfig, workers: int,
+                   pool: WorkerPool | None) -> tuple[np.ndarray, str]:
     """The round's shard (its episode index and checksum): kept from an interrupted run if whole (it is
     made from the same checkpoint, so it is the same), else collected and written."""
     if path.is_dir():
@@ -181,7 +195,7 @@ def _rollout_shard(out: Path, path: Path, round_: int, cfg: DaggerConfig, env: E
             return np.load(path / "episodes.npy", allow_pickle=False), verify_shard(path)
         except (DatasetError, OSError, ValueError):
             shutil.rmtree(path)
-    data = collect(out, round_, cfg, env, scenario, aim, workers)
+    data = collect(out, round_, cfg, env, scenario, aim, workers, pool)
     return data.episodes, write_shard(data, path)
 
 
@@ -215,16 +229,19 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
                       scenario: ScenarioConfig, aim: AimConfig, data_dir: Path, out: Path, resolved_config: dict,
                       workers: int = 1, progress: bool = True, collision_episodes: int | None = None,
                       say=lambda text: print(text, flush=True),
-                      selection: SelectionConfig = SelectionConfig(), tell=None) -> dict:
+                      selection: SelectionConfig = SelectionConfig(), tell=None,
+                      pool: WorkerPool | None = None) -> dict:
     """Offline training (resumed if begun), then either the choice of the model among its iterations
-    (`selection`) or the DAgger rounds not yet done; returns the model info."""
+    (`selection`) or the DAgger rounds not yet done, their rollouts in `workers` local processes or
+    `pool`'s workers; returns the model info."""
     if selection.scenarios and dagger.rounds:
         raise ConfigError("selection and dagger cannot be combined: DAgger fine-tunes the last iteration's model; "
                           "set selection.scenarios or dagger.rounds to 0")
     info = train(model_cfg, train_cfg, data_dir, out, resolved_config, progress, collision_episodes,
                  keep_iterations=selection.scenarios > 0)
     if selection.scenarios:
-        record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say, tell)
+        record = select_model(out, train_cfg.iterations, selection, env, scenario, workers, progress, say, tell,
+                              pool)
         return {**info, "selected_iteration": record["selected"]}
     shutil.rmtree(out / "selected", ignore_errors=True)  # chosen when selection was on: not the model now
     if dagger.rounds == 0:
@@ -241,7 +258,7 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     steps = window_steps(model_cfg, train_cfg)
     for r in range(done, dagger.rounds):
         name = f"shard-rollout-{r:05d}"
-        episodes, digest = _rollout_shard(out, folder / name, r, dagger, env, scenario, aim, workers)
+        episodes, digest = _rollout_shard(out, folder / name, r, dagger, env, scenario, aim, workers, pool)
         rates = rates[:r] + [float(episodes["collision"].mean())]
         say(f"dagger round {r + 1}/{dagger.rounds}: {len(episodes)} rollouts, collision rate {rates[-1]:.3f}")
         shards = shards[:r] + [{"name": name, "source": "rollout", "episodes": len(episodes), "checksum": digest}]

@@ -1,14 +1,17 @@
 """`intersect generate`: the offline dataset, AIM episodes plus uncoordinated collision episodes.
 
 Work is cut into shards whose content depends only on the config and the shard's position, so the
-dataset is byte-identical whatever the number of workers, and an interrupted run resumes by making
-only the shards that are missing.
+dataset is byte-identical whatever the number of workers or where they run, and an interrupted run
+resumes by making only the shards that are missing. Workers return their shards' arrays and this
+process writes them, so workers need no filesystem of their own (a Ray cluster's nodes).
 """
 from __future__ import annotations
 
 import json
 import shutil
 from concurrent.futures import FIRST_COMPLETED, wait
+from concurrent.futures.process import BrokenProcessPool
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -18,8 +21,9 @@ from tqdm import tqdm
 from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES,
                         DatasetError, ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, episode_counts, resolved
-from experiments.process import process_pool, settle_heap
+from experiments.process import WorkerPool, settle_heap, worker_died
 from experiments.registry import COLLISION_MAKER, make_controller
+from experiments.simulate import given_or_own
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
@@ -106,11 +110,6 @@ def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> Sh
                      np.concatenate(rewards), np.concatenate(steps), index, *final_arrays(finals))
 
 
-def _make_and_write(cfg: ExperimentConfig, spec: ShardSpec, folder: str) -> tuple[str, str, int]:
-    digest = write_shard(make_shard(cfg, spec), Path(folder) / spec.name)
-    return spec.name, digest, spec.count
-
-
 DATA_SECTIONS = ("aim", "dataset", "env", "scenario")
 """The config sections a dataset is made from (not how it is learnt from, chosen among or evaluated)."""
 
@@ -139,8 +138,9 @@ def _lock(cfg_data: dict, out: Path) -> None:
 
 
 def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, workers: int = 1,
-             progress: bool = True) -> dict:
-    """Make (or finish) the dataset in `out`; returns its manifest."""
+             progress: bool = True, pool: WorkerPool | None = None) -> dict:
+    """Make (or finish) the dataset in `out`, in `workers` local processes or `pool`'s workers; returns its
+    manifest."""
     n_free, n_col = episode_counts(cfg, episodes)
     cfg = replace(cfg, dataset=replace(cfg.dataset, out_dir=str(out)))
     full = resolved(cfg)
@@ -156,25 +156,38 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
     todo = [s for s in specs if s.name not in done]
     bar = tqdm(total=n_free + n_col, initial=sum(s.count for s in specs if s.name in done), unit="ep",
                desc=f"generate {out.name}", disable=None if progress else True, smoothing=0.1)
-    if workers <= 1:
-        for spec in todo:
-            name, digest, count = _make_and_write(cfg, spec, str(out))
-            done[name] = digest
-            bar.update(count)
-    else:
-        with process_pool(min(workers, len(todo) or 1)) as pool:
-            pending = {pool.submit(_make_and_write, cfg, spec, str(out)) for spec in todo}
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in finished:
-                    name, digest, count = f.result()
-                    done[name] = digest
-                    bar.update(count)
+    for spec, data in _shards(cfg, todo, min(workers, len(todo) or 1), pool):
+        done[spec.name] = write_shard(data, out / spec.name)
+        bar.update(spec.count)
     bar.close()
     manifest = {**run, "shards": [{"name": s.name, "source": s.source, "episodes": s.count,
                                    "checksum": done[s.name]} for s in specs]}
     write_json_atomic(manifest, out / "manifest.json")
     return manifest
+
+
+def _shards(cfg: ExperimentConfig, todo: list[ShardSpec], workers: int,
+            pool: WorkerPool | None) -> Iterator[tuple[ShardSpec, ShardData]]:
+    """Each shard of `todo` with its arrays, as they are made: here, or in the workers with at most two
+    shards per worker made and not yet written (a shard is tens of MB)."""
+    if pool is None and workers <= 1:
+        for spec in todo:
+            yield spec, make_shard(cfg, spec)
+        return
+    with given_or_own(pool, workers) as pool:
+        specs, pending = iter(todo), {}
+        while True:
+            while len(pending) < 2 * pool.workers and (spec := next(specs, None)) is not None:
+                pending[pool.submit(make_shard, cfg, spec)] = spec
+            if not pending:
+                return
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                try:
+                    data = f.result()
+                except BrokenProcessPool as exc:
+                    raise worker_died(exc) from exc
+                yield pending.pop(f), data
 
 
 def _complete(folder: Path) -> bool:

@@ -4,19 +4,45 @@ from __future__ import annotations
 import gc
 import multiprocessing
 import signal
-from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager
+from typing import Any, Protocol
+
+from sumo_bridge.errors import SimulationError
+
+
+BACKENDS = ("local", "ray")
+"""Where worker processes run: this machine's process pool, or a Ray cluster (experiments/ray_pool.py)."""
+
+
+class WorkerPool(Protocol):
+    """What the suite uses of a pool of SUMO workers, local or Ray's."""
+
+    workers: int
+
+    def submit(self, fn: Callable, /, *args: Any) -> Future: ...
+
+    def map(self, fn: Callable, *iterables: Iterable) -> Iterable: ...
+
+
+class LocalPool(ProcessPoolExecutor):
+    """`workers` processes on this machine, started fresh (a forked child would inherit the parent's
+    libsumo)."""
+
+    def __init__(self, workers: int) -> None:
+        super().__init__(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                         initializer=_leave_interrupts_to_the_parent)
+        self.workers = workers
 
 
 @contextmanager
-def process_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
-    """Worker processes, started fresh (a forked child would inherit the parent's libsumo). Ctrl-C is
-    the parent's alone: the workers ignore SIGINT, and when the parent is interrupted (or fails) it
-    kills them at once instead of waiting for their queued work. What they were writing is written
-    under a temporary name and renamed, so nothing half-made is left to pass for finished."""
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_leave_interrupts_to_the_parent)
+def process_pool(workers: int) -> Iterator[LocalPool]:
+    """A `LocalPool`. Ctrl-C is the parent's alone: the workers ignore SIGINT, and when the parent is
+    interrupted (or fails) it kills them at once instead of waiting for their queued work. What the
+    parent writes from their results is written under a temporary name and renamed, so nothing
+    half-made is left to pass for finished."""
+    pool = LocalPool(workers)
     try:
         yield pool
     except BaseException:
@@ -25,6 +51,11 @@ def process_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+
+
+def worker_died(exc: BaseException) -> SimulationError:
+    """The one-line error for a local worker process that died (killed, or SUMO crashed in it)."""
+    return SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why")
 
 
 def _leave_interrupts_to_the_parent() -> None:

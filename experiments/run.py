@@ -27,7 +27,6 @@ import hashlib
 import json
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,7 +38,8 @@ from dt.model import BC_KIND, DT_KIND
 from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
 from experiments.plan import Evaluation, evaluations, model_kinds, model_stage
-from experiments.simulate import default_workers, worker_pool, write_episodes
+from experiments.process import WorkerPool
+from experiments.simulate import worker_pool, write_episodes
 from experiments.tables import needed_settings, needs_every_share
 
 
@@ -68,8 +68,10 @@ def code_fingerprint() -> str:
 
 
 class Runner:
-    def __init__(self, cfg: ExperimentConfig, out: Path, workers: int, progress: bool = True) -> None:
-        self.cfg, self.out, self.workers, self.progress = cfg, out, workers, progress
+    def __init__(self, cfg: ExperimentConfig, out: Path, pool: WorkerPool | None, progress: bool = True) -> None:
+        """`pool`: the run's SUMO workers (None: everything runs in this process)."""
+        self.cfg, self.out, self.progress, self.pool = cfg, out, progress, pool
+        self.workers = pool.workers if pool is not None else 1
         self.stages_file = out / "stages.json"
         self.stages: dict[str, str] = json.loads(self.stages_file.read_text()) if self.stages_file.is_file() else {}
         self.log: list[str] = []
@@ -120,7 +122,7 @@ class Runner:
         if not self._done("dataset", key, folder / "manifest.json"):
             self._start("dataset", key, folder)
             start = time.perf_counter()
-            generate(self.cfg, folder, None, self.workers, progress=self.progress)
+            generate(self.cfg, folder, None, self.workers, progress=self.progress, pool=self.pool)
             self._record("dataset", key)
             self.say(f"dataset: {time.perf_counter() - start:.1f} s")
         return folder
@@ -162,13 +164,13 @@ class Runner:
             train_with_dagger(c.model, c.train, c.dagger, c.env, c.scenario, c.aim, dataset, folder,
                               {"model": dataclasses.asdict(c.model), "train": dataclasses.asdict(c.train)},
                               workers=self.workers, progress=self.progress, collision_episodes=collision_episodes,
-                              say=self.say, selection=c.selection, tell=self.tell)
+                              say=self.say, selection=c.selection, tell=self.tell, pool=self.pool)
         self._record(stage, key)
         self.say(f"{stage}: trained on {n_aim} AIM + {collision_episodes} collision episodes in "
                   f"{time.perf_counter() - start:.1f} s")
         return folder
 
-    def evaluate(self, ev: Evaluation, pool: ProcessPoolExecutor | None = None) -> pd.DataFrame:
+    def evaluate(self, ev: Evaluation) -> pd.DataFrame:
         path = self.out / "episodes" / f"{ev.name}.csv"
         job_fields = {k: v for k, v in dataclasses.asdict(ev.job).items() if k != "model_path"}
         key = config_hash({"job": job_fields, "code": self.code,
@@ -177,28 +179,33 @@ class Runner:
         if not self._done(stage, key, path):
             path.parent.mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
-            write_episodes(ev.job, path, workers=self.workers, progress=self.progress, pool=pool)
+            write_episodes(ev.job, path, workers=self.workers, progress=self.progress, pool=self.pool)
             self._record(stage, key)
             self.say(f"{stage}: {ev.job.scenarios} episodes in {time.perf_counter() - start:.1f} s")
         return pd.read_csv(path)
 
 
 def run_experiment(path: Path | str, out: Path | None = None, workers: int | None = None,
-                   progress: bool = True) -> Path:
-    """Run the experiment file; returns the results folder."""
+                   progress: bool = True, backend: str | None = None) -> Path:
+    """Run the experiment file, its SUMO work on `backend` (default: the file's `backend:`); returns the
+    results folder."""
     cfg = load_experiment(path)
     check_runnable(cfg)
     out = Path(out) if out is not None else Path("results") / cfg.name
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(yaml.safe_dump(_plain(resolved(cfg)), sort_keys=False))
-    runner = Runner(cfg, out, workers or default_workers(), progress)
+    # one set of workers for the whole run (dataset, selection, DAgger, evaluations): each keeps its SUMO
+    with worker_pool(workers, backend or cfg.backend) as pool:
+        return _run(cfg, out, Runner(cfg, out, pool, progress))
+
+
+def _run(cfg: ExperimentConfig, out: Path, runner: Runner) -> Path:
     start = time.perf_counter()
     dataset = runner.make_dataset()
     ev = cfg.evaluate
     shares = dict.fromkeys([ev.model_share, *(ev.collision_shares if needs_every_share(cfg) else ())])
     models = {share: {kind: runner.train_model(share, dataset, kind) for kind in model_kinds(cfg)} for share in shares}
-    with worker_pool(runner.workers) as pool:  # the evaluations share worker processes
-        frames = {e.name: runner.evaluate(e, pool) for e in evaluations(cfg, needed_settings(cfg), models)}
+    frames = {e.name: runner.evaluate(e) for e in evaluations(cfg, needed_settings(cfg), models)}
     report.write(cfg, out, frames, models[ev.model_share][DT_KIND], runner)
     runner.say(f"experiment {cfg.name}: {time.perf_counter() - start:.1f} s; results in {out}")
     return out

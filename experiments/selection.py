@@ -38,7 +38,8 @@ import pandas as pd
 from dt.dataset import write_json_atomic
 from dt.train import copy_model
 from experiments.registry import LEARNED
-from experiments.simulate import SimulateJob, simulate, worker_pool
+from experiments.process import WorkerPool
+from experiments.simulate import SimulateJob, given_or_own, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig
@@ -140,7 +141,7 @@ def _drive(folder: Path, scale: float, scenarios: int, seed: int, cfg: Selection
 
 def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfig, scenario: ScenarioConfig,
                  workers: int = 1, progress: bool = True, say=lambda text: print(text, flush=True),
-                 tell=None) -> dict:
+                 tell=None, pool: WorkerPool | None = None) -> dict:
     """Measure the iterations of run `out` not yet measured (and the finalists, with `cfg.finalists`),
     put the best one in `out/selected/` and return the selection record (the setting, one row per
     iteration, the one chosen). Each candidate's line goes to `tell` (default: `say`), the finalists'
@@ -156,7 +157,7 @@ def select_model(out: Path, iterations: int, cfg: SelectionConfig, env: EnvConfi
         write_json_atomic(record, path)
         return record
 
-    with worker_pool(workers) as pool:  # the candidates' rollouts share worker processes
+    with given_or_own(pool, workers) as pool:  # the candidates' rollouts share worker processes
         def run(job: SimulateJob) -> pd.DataFrame:
             return simulate(job, workers, progress=progress, pool=pool)[0]
 

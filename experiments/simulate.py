@@ -10,9 +10,8 @@ import collections
 import math
 import os
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,12 +21,12 @@ from tqdm import tqdm
 
 from aim.manager import AimConfig
 from aim.safety import FilterConfig
-from experiments.process import process_pool, settle_heap
+from experiments.process import BACKENDS, WorkerPool, process_pool, settle_heap, worker_died
 from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
-from sumo_bridge.errors import ConfigError, SimulationError
+from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
 from sumo_bridge.types import DRIVING, Controller
 
@@ -176,12 +175,22 @@ def default_workers() -> int:
 
 
 @contextmanager
-def worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
-    """Worker processes for several `simulate` calls (None for one worker: the calls run here). Each
-    keeps its imports, SUMO session and controllers from one call to the next, so a series of short
-    calls (selection's candidates, an experiment's evaluations) starts them once instead of per call."""
-    if workers < 1:
+def worker_pool(workers: int | None, backend: str = "local") -> Iterator[WorkerPool | None]:
+    """Worker processes for several `simulate` calls: `workers` local ones (None for one worker: the
+    calls run here), or Ray actors (`workers`, default one per CPU of the cluster). Each keeps its
+    imports, SUMO session and controllers from one call to the next, so a series of short calls
+    (selection's candidates, an experiment's evaluations) starts them once instead of per call."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend '{backend}' (known: {', '.join(BACKENDS)})")
+    if workers is not None and workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
+    if backend == "ray":
+        from experiments.ray_pool import RayPool
+
+        with RayPool(workers) as pool:
+            yield pool
+        return
+    workers = workers or default_workers()
     if workers == 1:
         yield None
         return
@@ -189,13 +198,19 @@ def worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
         yield pool
 
 
+def given_or_own(pool: WorkerPool | None, workers: int):
+    """`pool` itself if given (not closed here), else a local `worker_pool(workers)` for the block."""
+    return nullcontext(pool) if pool is not None else worker_pool(workers)
+
+
 def stream(job: SimulateJob, workers: int = 1, progress: bool = True,
-           pool: ProcessPoolExecutor | None = None) -> Iterator[list[tuple[dict, list[tuple]]]]:
+           pool: WorkerPool | None = None) -> Iterator[list[tuple[dict, list[tuple]]]]:
     """Each task's (episode row, trajectory rows) in scenario order, as they are done. At most a few
     tasks per worker are queued at a time, so memory does not grow with the number of scenarios. With
-    `pool` (from `worker_pool(workers)`) they run in its processes instead of ones started here."""
+    `pool` (from `worker_pool`) they run in its workers instead of ones started here."""
     if workers < 1:
         raise ConfigError(f"workers must be >= 1, got {workers}")
+    workers = pool.workers if pool is not None else workers
     n_tasks, chunks = _chunks(job, workers)
     # disable=None: a bar on a terminal only; written to a log it would be thousands of redraws
     bar = tqdm(total=job.scenarios, unit="ep", desc=f"{job.controller} {job.env.network}",
@@ -216,7 +231,7 @@ def stream(job: SimulateJob, workers: int = 1, progress: bool = True,
 
 
 def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
-             pool: ProcessPoolExecutor | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+             pool: WorkerPool | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     """Episodes table (one row per scenario) and, if asked, the trajectories table."""
     results = [r for part in stream(job, workers, progress, pool) for r in part]
     episodes = pd.DataFrame([r for r, _ in results], columns=list(EPISODE_COLUMNS))
@@ -226,15 +241,17 @@ def simulate(job: SimulateJob, workers: int = 1, progress: bool = True,
     return episodes, trajectories
 
 
-def simulate_to(job: SimulateJob, folder: Path, workers: int = 1, progress: bool = True) -> Path:
+def simulate_to(job: SimulateJob, folder: Path, workers: int = 1, progress: bool = True,
+                pool: WorkerPool | None = None) -> Path:
     """The job's episodes.csv (and trajectories.csv) in `folder`; returns episodes.csv."""
     episodes = folder / "episodes.csv"
-    write_episodes(job, episodes, folder / "trajectories.csv" if job.trajectories else None, workers, progress)
+    write_episodes(job, episodes, folder / "trajectories.csv" if job.trajectories else None, workers, progress,
+                   pool)
     return episodes
 
 
 def write_episodes(job: SimulateJob, episodes: Path, trajectories: Path | None = None, workers: int = 1,
-                   progress: bool = True, pool: ProcessPoolExecutor | None = None) -> None:
+                   progress: bool = True, pool: WorkerPool | None = None) -> None:
     """The job's episode rows (and trajectory rows) written as the episodes finish: the same bytes as
     `simulate`'s tables written whole, in memory that does not grow with the scenarios. Each file is
     written under a temporary name and renamed at the end."""
@@ -259,7 +276,7 @@ def write_episodes(job: SimulateJob, episodes: Path, trajectories: Path | None =
             tmp[k].unlink(missing_ok=True)
 
 
-def _in_order(pool: ProcessPoolExecutor, job: SimulateJob, chunks: Iterator[list[int]], bar: tqdm,
+def _in_order(pool: WorkerPool, job: SimulateJob, chunks: Iterator[list[int]], bar: tqdm,
               ahead: int) -> Iterator[list[tuple[dict, list[tuple]]]]:
     """The tasks' results in order, with at most `ahead` tasks submitted and not yet taken."""
     queued: collections.deque = collections.deque()
@@ -273,7 +290,7 @@ def _in_order(pool: ProcessPoolExecutor, job: SimulateJob, chunks: Iterator[list
             bar.update(len(part))
             yield part
     except BrokenProcessPool as exc:
-        raise SimulationError(f"a SUMO worker process died ({exc}); rerun with --workers 1 to see why") from exc
+        raise worker_died(exc) from exc
     finally:
         for future in queued:
             future.cancel()

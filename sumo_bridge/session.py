@@ -69,14 +69,24 @@ def sumo_command(net_path: Path, dt_s: float, check_collisions: bool) -> list[st
     return cmd
 
 
+_READ_BEFORE: set[tuple] = set()
+"""Nets (path, size, modification time, command) the `sumo` binary has read in this process: a switch
+back to one skips the binary's start, which costs ten times the load itself."""
+
+
 def _preflight(cmd: list[str]) -> None:
     """Load the net once in the `sumo` binary: libsumo crashes the whole process on a net it cannot read."""
+    stat = Path(cmd[2]).stat()
+    key = (cmd[2], stat.st_size, stat.st_mtime_ns, tuple(cmd))
+    if key in _READ_BEFORE:
+        return
     done = subprocess.run([*cmd, "--end", "0"], capture_output=True, text=True)
     if done.returncode != 0:
         lines = [ln.strip() for ln in (done.stderr + done.stdout).splitlines() if ln.strip().startswith("Error")]
         rc = done.returncode
         detail = lines[0] if lines else (f"it crashed reading the net (signal {-rc})" if rc < 0 else f"exit status {rc}")
         raise SumoStartError(f"SUMO could not start on {cmd[2]}: {detail}")
+    _READ_BEFORE.add(key)
 
 
 _HOLDER: list[SumoSession] = []

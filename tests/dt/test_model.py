@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dt.model import (HUMAN_WEIGHTS, BCConfig, BehaviourCloning, DecisionTransformer, DTConfig, KVCache, dropout,
-                      keep_mask, split_humans, state_features, window_mask, with_humans)
+                      keep_mask, split_humans, state_features, use_fused_kernels, window_mask, with_humans)
 from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 
@@ -235,6 +235,25 @@ def test_the_training_attention_path_computes_what_the_fused_one_does(steps):
     x = inputs(b=2, k=steps)
     train_out = m.train()(*x)
     assert torch.allclose(train_out, m.eval()(*x), atol=1e-5)
+
+
+@pytest.mark.parametrize("steps", [8, 20])
+def test_the_fused_kernels_of_the_cuda_path_drop_out_in_training_and_change_nothing_in_evaluation(steps):
+    # The CUDA path (torch's dropout kernels, the attention through SDPA with dropout_p), run on the CPU.
+    torch.manual_seed(0)
+    plain = DecisionTransformer(replace(CFG, dropout=0.3))
+    fused = use_fused_kernels(DecisionTransformer(replace(CFG, dropout=0.3)))
+    fused.load_state_dict(plain.state_dict())
+    assert all(m.fused for m in fused.modules() if hasattr(type(m), "fused")) and not plain.blocks[0].attn.fused
+    x = inputs(b=2, k=steps)
+    assert torch.equal(fused.eval()(*x), plain.eval()(*x))
+    torch.manual_seed(1)
+    a = fused.train()(*x)
+    torch.manual_seed(1)
+    assert torch.equal(a, fused(*x))  # seeded like any torch kernel
+    assert not torch.allclose(a, fused(*x))  # and a fresh mask each draw
+    y = dropout(torch.ones(200_000), 0.3, training=True, fused=True)
+    assert abs(float((y == 0).float().mean()) - 0.3) < 0.005 and abs(float(y.mean()) - 1.0) < 0.01
 
 
 def test_behaviour_cloning_steps_compute_what_it_computes_on_the_whole_episode():

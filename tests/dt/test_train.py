@@ -70,6 +70,9 @@ def test_without_a_terminal_progress_is_a_line_per_iteration_not_bar_redraws(set
     cfg, data = setup
     done = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(tmp_path / "run"))
     assert done.returncode == 0, done.stderr
+    clock = [line for line in done.stdout.splitlines() if " s per step on " in line]
+    assert len(clock) == 1 and clock[0].startswith("train: ") and "on cpu (" in clock[0], done.stdout
+    assert float(clock[0].split()[1]) > 0
     lines = [line for line in done.stdout.splitlines() if line.startswith("train: iteration")]
     assert [line.split(",")[0] for line in lines] == [f"train: iteration {i}/3" for i in (1, 2, 3)]
     losses = [float(line.rsplit(" ", 1)[1]) for line in lines]
@@ -171,6 +174,22 @@ def test_a_missing_dataset_is_one_line(setup, tmp_path):
                      "--out", str(tmp_path / "run"))
     assert done.returncode == 2 and "manifest.json missing" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_on_a_cpu_training_keeps_the_cheap_masks_and_the_clock_speaks_once():
+    from dt.model import DecisionTransformer, DTConfig
+    from dt.train import StepClock, for_training, to_device
+
+    cpu = torch.device("cpu")
+    model = for_training(DecisionTransformer(DTConfig(n_layer=1, n_embd=16, n_head=2, dropout=0.1)), cpu)
+    assert not any(getattr(m, "fused", False) for m in model.modules())  # CPU results stay as they were
+    t = torch.arange(6.0)
+    assert torch.equal(to_device(t, cpu), t)
+    said = []
+    clock = StepClock(cpu, "fp32", said.append, timed=3)
+    for _ in range(10):
+        clock.tick()
+    assert len(said) == 1 and said[0].startswith("train: ") and "s per step on cpu (fp32), measured over 3 steps" in said[0]
 
 
 def test_loss_weights_drop_padding_and_parked_slots_and_stress_changes_of_action():

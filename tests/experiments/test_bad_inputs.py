@@ -129,6 +129,7 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
     "ensemble weight inf": (_simulate("--controller", "aim", "--ensemble-age-weight", "inf"),
                             "--ensemble-age-weight: must be a finite number"),
     "workers zero": (_simulate("--controller", "aim", "--workers", "0"), "--workers must be >= 1"),
+    "unknown backend": (_simulate("--controller", "aim", "--backend", "slurm"), "invalid choice: 'slurm'"),
     "learning rate nan": (_yaml("train:\n  learning_rate: .nan\n"), "train.learning_rate: expected a finite number"),
     "target return nan in yaml": (_yaml("evaluate:\n  target_return: .inf\n"), "evaluate.target_return: expected a finite"),
     # sizes that cannot be bounded

@@ -144,6 +144,7 @@ def test_a_dataset_from_another_config_is_refused_and_left_alone(tmp_path, confi
     ("aim:\n  tile_m: -1\n", "aim.tile_m must be > 0"),
     ("dataset:\n  expert: dt\n", "dataset.expert: 'dt' is not a driving controller that needs no trained model"),
     ("dataset:\n  expert: telepathy\n", "unknown controller 'telepathy'"),
+    ("backend: slurm\n", "backend: unknown backend 'slurm' (known: local, ray)"),
 ])
 def test_bad_experiment_files_are_one_line_errors_and_write_nothing(tmp_path, text, message):
     path = tmp_path / "bad.yaml"

@@ -15,6 +15,7 @@ import yaml
 from dt.model import DecisionTransformer
 from experiments import cli
 from experiments.config import load_experiment
+from experiments.tables import TABLES
 from sumo_bridge.sumo_home import binary, sumo_home
 from tests.cli import intersect
 
@@ -67,8 +68,11 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, reque
     if path.name == "quick.yaml":  # the module's run of it, with the plug-in among its baselines
         config, out, _ = request.getfixturevalue("quick_run")
         stdout = (out.parent / "stdout.txt").read_text()
-    else:  # one collision share: the quick run has a DT per share of Table I
-        config, out = tiny_copy(path, tmp_path, evaluate={"collision_shares": [0.1]}), tmp_path / "results"
+    else:  # one collision share, and the file's own tables or else Table I: the quick run has every table
+        tables = load_experiment(path).evaluate.tables
+        own = {"tables": list(tables)} if set(tables) != set(TABLES) else {"tables": ["I"]}
+        config = tiny_copy(path, tmp_path, evaluate={"collision_shares": [0.1], **own})
+        out = tmp_path / "results"
         stdout = run(config, out).stdout
     cfg = load_experiment(path if path.name == "quick.yaml" else config)
     for table in cfg.evaluate.tables:
@@ -193,7 +197,12 @@ def test_after_a_code_change_the_evaluations_run_again_and_the_reused_dataset_an
         f.write("# another version of the filter\n")
     model_time = (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns
     before = json.loads((out / "stages.json").read_text())
-    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet", cwd=tree, pythonpath=plugins)
+    table_one = tmp_path / "table_one.yaml"  # Table I's evaluations suffice, and the dataset and models stay
+    data = yaml.safe_load(config.read_text())
+    data["evaluate"]["tables"] = ["I"]
+    table_one.write_text(yaml.safe_dump({**data, "name": config.stem}))
+    done = intersect("run", str(table_one), "--out", str(out), "--workers", "1", "--quiet", cwd=tree,
+                     pythonpath=plugins)
     assert done.returncode == 0, done.stderr
     summary, after = (out / "summary.md").read_text(), json.loads((out / "stages.json").read_text())
     assert f"dataset: reused, made by other code ({before['code:dataset']})" in summary
