@@ -154,3 +154,13 @@ def test_a_run_folder_ships_only_the_files_of_its_model(tmp_path):
         (tmp_path / sub / "model.safetensors").write_bytes(b"w")
     assert _shipped_files(tmp_path) == [tmp_path / "selected" / "model.json", tmp_path / "selected" / "model.safetensors"]
     assert _shipped_files(tmp_path / "checkpoint") == [tmp_path / "checkpoint" / n for n in ("model.json", "model.safetensors")]
+
+
+def test_without_ray_installed_the_backend_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    from tests.cli import intersect_here
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` then fails as where it is not installed
+    done = intersect_here("simulate", "--controller", "aim", "--scenarios", "2", "--out", str(tmp_path / "out"),
+                          "--backend", "ray", "--no-progress")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "--backend ray needs Ray: pip install" in done.stderr and not (tmp_path / "out").exists()
