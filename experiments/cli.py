@@ -6,6 +6,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 
 import pandas as pd
@@ -230,8 +231,11 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = load_experiment(args.config)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
     start = time.perf_counter()
+    backend = args.backend or cfg.backend
+    workers = workers_for(args.workers, backend)  # a bad --workers is refused even where no worker is needed
+    rollouts = not args.bc and (cfg.selection.scenarios or cfg.dagger.rounds)  # what SUMO workers are for here
     with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out, \
-            pool_for(args, cfg.backend) as pool:
+            (worker_pool(workers, backend) if rollouts else nullcontext()) as pool:
         if args.bc:  # as `intersect run` trains it: no selection, no DAgger
             info = train(cfg.bc, cfg.train, data, out, {"bc": asdict(cfg.bc), "train": asdict(cfg.train)},
                          progress=not args.no_progress)
