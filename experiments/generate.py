@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 import shutil
 from collections.abc import Iterator
-from concurrent.futures import FIRST_COMPLETED, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -21,7 +19,7 @@ from tqdm import tqdm
 from dt.dataset import (COLLISION_SOURCE, EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES,
                         DatasetError, ShardData, final_arrays, verify_shard, write_json_atomic, write_shard)
 from experiments.config import ExperimentConfig, episode_counts, resolved
-from experiments.process import WorkerPool, settle_heap, worker_died
+from experiments.process import WorkerPool, in_order, settle_heap
 from experiments.registry import COLLISION_MAKER, make_controller
 from experiments.simulate import given_or_own
 from sumo_bridge.env import IntersectionEnv
@@ -168,26 +166,14 @@ def generate(cfg: ExperimentConfig, out: Path, episodes: int | None = None, work
 
 def _shards(cfg: ExperimentConfig, todo: list[ShardSpec], workers: int,
             pool: WorkerPool | None) -> Iterator[tuple[ShardSpec, ShardData]]:
-    """Each shard of `todo` with its arrays, as they are made: here, or in the workers with at most two
+    """Each shard of `todo` with its arrays, in order: made here, or in the workers with at most two
     shards per worker made and not yet written (a shard is tens of MB)."""
     if pool is None and workers <= 1:
         for spec in todo:
             yield spec, make_shard(cfg, spec)
         return
     with given_or_own(pool, workers) as pool:
-        specs, pending = iter(todo), {}
-        while True:
-            while len(pending) < 2 * pool.workers and (spec := next(specs, None)) is not None:
-                pending[pool.submit(make_shard, cfg, spec)] = spec
-            if not pending:
-                return
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                try:
-                    data = f.result()
-                except BrokenProcessPool as exc:
-                    raise worker_died(exc) from exc
-                yield pending.pop(f), data
+        yield from zip(todo, in_order(pool, make_shard, ((cfg, spec) for spec in todo), 2 * pool.workers))
 
 
 def _complete(folder: Path) -> bool:

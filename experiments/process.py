@@ -1,11 +1,13 @@
 """Settings for the long-running processes that step SUMO: the CLI's and every worker's."""
 from __future__ import annotations
 
+import collections
 import gc
 import multiprocessing
 import signal
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from typing import Any, Protocol
 
@@ -51,6 +53,25 @@ def process_pool(workers: int) -> Iterator[LocalPool]:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+
+
+def in_order(pool: WorkerPool, fn: Callable, calls: Iterable[tuple], ahead: int) -> Iterator[Any]:
+    """`fn(*args)` for each args of `calls`, run in the pool, the results in order, with at most
+    `ahead` calls submitted and not yet taken (so memory does not grow with the calls); what is still
+    queued is cancelled if the caller stops early."""
+    calls, queued = iter(calls), collections.deque()
+    try:
+        while True:
+            while len(queued) < ahead and (args := next(calls, None)) is not None:
+                queued.append(pool.submit(fn, *args))
+            if not queued:
+                return
+            yield queued.popleft().result()
+    except BrokenProcessPool as exc:
+        raise worker_died(exc) from exc
+    finally:
+        for future in queued:
+            future.cancel()
 
 
 def worker_died(exc: BaseException) -> SimulationError:

@@ -6,11 +6,9 @@ scenario order, so the tables do not depend on the number of workers.
 """
 from __future__ import annotations
 
-import collections
 import math
 import os
 from collections.abc import Iterator
-from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +19,7 @@ from tqdm import tqdm
 
 from aim.manager import AimConfig
 from aim.safety import FilterConfig
-from experiments.process import BACKENDS, WorkerPool, process_pool, settle_heap, worker_died
+from experiments.process import BACKENDS, WorkerPool, in_order, process_pool, settle_heap
 from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
 from sumo_bridge.env import EnvConfig, IntersectionEnv
@@ -279,21 +277,9 @@ def write_episodes(job: SimulateJob, episodes: Path, trajectories: Path | None =
 def _in_order(pool: WorkerPool, job: SimulateJob, chunks: Iterator[list[int]], bar: tqdm,
               ahead: int) -> Iterator[list[tuple[dict, list[tuple]]]]:
     """The tasks' results in order, with at most `ahead` tasks submitted and not yet taken."""
-    queued: collections.deque = collections.deque()
-    try:
-        while True:
-            while len(queued) < ahead and (chunk := next(chunks, None)) is not None:
-                queued.append(pool.submit(run_chunk, job, chunk))
-            if not queued:
-                return
-            part = queued.popleft().result()
-            bar.update(len(part))
-            yield part
-    except BrokenProcessPool as exc:
-        raise worker_died(exc) from exc
-    finally:
-        for future in queued:
-            future.cancel()
+    for part in in_order(pool, run_chunk, ((job, chunk) for chunk in chunks), ahead):
+        bar.update(len(part))
+        yield part
 
 
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> None:
