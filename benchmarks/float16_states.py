@@ -1,12 +1,13 @@
-"""Would float16 storage lose anything the model sees? Training on a dataset as stored and with its
-states, route positions and actions rounded through float16, the same seeds, alternated.
+"""Does float16 storage (dataset format 5) lose anything the model sees? A float32 dataset (format 4) is
+rewritten as format 5 by the suite's shard writer, and the experiment's model is trained on
+each, the same seeds, one after the other.
 
-Usage: python benchmarks/float16_states.py --dataset DIR [--config experiments/quick.yaml] [--steps N]
-                                           [--seeds 0 1 2]
+Usage: python benchmarks/float16_states.py --dataset DIR [--config experiments/quick.yaml]
+                                           [--steps N] [--seeds 0 1 2]
 
-Prints per seed the mean loss of the last 100 steps both ways and their ratio, the rounding's largest
-and mean error per array, and the bytes per episode of the dataset now and with those arrays (and
-the final states) in float16. The format itself is unchanged: the rounding is applied to each batch.
+Prints per seed the mean loss of the last 100 steps on both and their ratio, the rounding's largest
+and mean error per array, and the bytes per episode of the two folders as they lie on disk. `--steps`
+trains one iteration of N steps instead of the config's whole schedule.
 """
 from __future__ import annotations
 
@@ -19,55 +20,62 @@ from pathlib import Path
 
 import numpy as np
 
-from dt.dataset import Dataset
+from dt.dataset import ARRAYS, FORMAT_VERSION, HALF_ARRAYS, Dataset, ShardData, write_json_atomic, write_shard
 from dt.train import train
 from experiments.config import load_experiment
 
-HALVED = ("states", "route_pos", "actions")
-"""The float32 arrays of a step a float16 format would halve (with `final_states`, per episode)."""
+
+def as_format_5(data: Dataset, out: Path) -> Dataset:
+    """The dataset's shards written again by this code's writer, under a manifest of this format."""
+    entries = []
+    for entry, shard in zip(data.manifest["shards"], data.shards):
+        digest = write_shard(ShardData(*(np.asarray(shard[name]) for name in ARRAYS)), out / entry["name"])
+        entries.append({**entry, "checksum": digest})
+    write_json_atomic({**data.manifest, "format_version": FORMAT_VERSION, "shards": entries}, out / "manifest.json")
+    return Dataset(out)
 
 
-def _rounded(windows):
-    def draw(self, k, batch, rng):
-        out = windows(self, k, batch, rng)
-        for name in HALVED:
-            out[name] = out[name].astype(np.float16).astype(np.float32)
-        return out
-    return draw
+def last_losses(path: Path) -> float:
+    with open(path / "loss.csv") as f:
+        return float(np.mean([float(r["loss"]) for r in csv.DictReader(f)][-100:]))
+
+
+def size_per_episode(data: Dataset) -> float:
+    return sum(f.stat().st_size for f in data.path.glob("shard-*/*.npy")) / data.n_episodes
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", type=Path, required=True)
     p.add_argument("--config", default="experiments/quick.yaml")
-    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--steps", type=int, default=0, help="one iteration of this many steps (0: the config's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = p.parse_args()
     cfg = load_experiment(args.config)
-    stored = Dataset.windows
-    with tempfile.TemporaryDirectory() as tmp:
-        for seed in args.seeds:
-            t = replace(cfg.train, iterations=1, steps_per_iteration=args.steps, seed=seed)
-            loss = {}
-            for fmt, windows in (("float32", stored), ("float16", _rounded(stored))):
-                Dataset.windows = windows
-                out = Path(tmp) / f"{fmt}-{seed}"
-                train(cfg.model, t, args.dataset, out, {"model": asdict(cfg.model), "train": asdict(t)}, progress=False)
-                loss[fmt] = float(np.mean([float(r["loss"]) for r in csv.DictReader(open(out / "loss.csv"))][-100:]))
-                shutil.rmtree(out)
-            Dataset.windows = stored
-            print(f"seed {seed}: mean loss of the last 100 of {args.steps} steps: float32 {loss['float32']:.7f}, "
-                  f"float16 {loss['float16']:.7f}, ratio {loss['float16'] / loss['float32']:.6f}")
     data = Dataset(args.dataset)
-    for name in HALVED:
-        x = np.concatenate([np.asarray(s[name]) for s in data.shards])
-        err = np.abs(x.astype(np.float16).astype(np.float32) - x)
-        print(f"{name}: largest |value| {np.abs(x).max():.2f}, rounding error largest {err.max():.4f}, mean {err.mean():.5f}")
-    files = [f for f in args.dataset.glob("shard-*/*.npy")]
-    total = sum(f.stat().st_size for f in files)
-    halved = sum(f.stat().st_size for f in files if f.stem in (*HALVED, "final_states")) / 2
-    print(f"bytes per episode: {total / data.n_episodes:,.0f} now, {(total - halved) / data.n_episodes:,.0f} with "
-          f"float16 ({(total - halved) / total:.2f} x)")
+    if data.version != 4:
+        p.error(f"{args.dataset} is format {data.version}; this compares a format-4 dataset (float32) with format 5")
+    t = replace(cfg.train, iterations=1, steps_per_iteration=args.steps) if args.steps else cfg.train
+    with tempfile.TemporaryDirectory() as tmp:
+        half = as_format_5(data, Path(tmp) / "format5")
+        for seed in args.seeds:
+            ts, loss = replace(t, seed=seed), {}
+            for name, dataset in (("float32", data), ("float16", half)):
+                out = Path(tmp) / f"{name}-{seed}"
+                train(cfg.model, ts, dataset.path, out, {"model": asdict(cfg.model), "train": asdict(ts)},
+                      progress=False)
+                loss[name] = last_losses(out)
+                shutil.rmtree(out)
+            print(f"seed {seed}: mean loss of the last 100 of {ts.iterations * ts.steps_per_iteration} steps: "
+                  f"float32 {loss['float32']:.7f}, float16 {loss['float16']:.7f}, "
+                  f"ratio {loss['float16'] / loss['float32']:.6f}", flush=True)
+        for name in HALF_ARRAYS:
+            x, y = (np.concatenate([np.asarray(s[name], dtype=np.float32) for s in d.shards]) for d in (data, half))
+            err = np.abs(y - x)
+            print(f"{name}: largest |value| {np.abs(x).max():.2f}, rounding error largest {err.max():.4f}, "
+                  f"mean {err.mean():.5f}")
+        before, after = size_per_episode(data), size_per_episode(half)
+        print(f"bytes per episode on disk: {before:,.0f} float32, {after:,.0f} format 5 ({after / before:.2f} x)")
 
 
 if __name__ == "__main__":

@@ -4,14 +4,14 @@ Layout of a dataset folder:
 
     manifest.json            resolved config, seed, counts, format version, shard list with checksums
     shard-aim-00000/         one shard: every array as a .npy file (memory-mapped on read)
-        states.npy           (T, n, 6) float32   per step: the paper's state of every vehicle slot
+        states.npy           (T, n, 6) float16   per step: the paper's state of every vehicle slot
         status.npy           (T, n)    int8      0 not yet entered, 1 driving, 2 left
-        route_pos.npy        (T, n)    float32   front bumper's distance along its route [m]
-        actions.npy          (T, n)    float32   commanded accelerations [m/s^2] (rollouts: the expert's)
+        route_pos.npy        (T, n)    float16   front bumper's distance along its route [m]
+        actions.npy          (T, n)    float16   commanded accelerations [m/s^2] (rollouts: the expert's)
         rewards.npy          (T,)      float32
         timesteps.npy        (T,)      int32     step index within the episode
         episodes.npy         (E,)      structured: offset, length, collision, source, seed, index, return
-        final_states.npy     (E, n, 6) float32   per episode: the state after its last action
+        final_states.npy     (E, n, 6) float16   per episode: the state after its last action
         final_status.npy     (E, n)    int8      and the status then (format 3 on)
         humans.npy           (E, n)    uint8     per episode: 1 where the slot's vehicle is human-driven (format 4 on)
         checksum             sha256 of the files above, in this order
@@ -19,8 +19,15 @@ Layout of a dataset folder:
 T counts the steps of every episode of the shard end to end; episode e is rows
 offset[e] .. offset[e] + length[e] - 1. An episode of source 'rollout' (DAgger, `experiments/dagger.py`)
 was driven by a model: its actions are what the expert commanded in those states, and its `return` is
-the return-to-go the model started from, so that its returns-to-go are the ones the model was given. A shard is written under a temporary name and renamed, so a
-shard folder that exists is complete; its checksum is checked again when the dataset is opened.
+the return-to-go the model started from, so that its returns-to-go are the ones the model was given.
+A shard is written under a temporary name and renamed, so a shard folder that exists is complete; its
+checksum is checked again when the dataset is opened.
+
+The arrays of `HALF_ARRAYS` are stored in float16 from format 5 (float32 before), which halves a
+dataset. On the suite's networks that rounds a position by at most 6 cm and an acceleration by 0.0004
+m/s^2, and a model trained on them has the float32 losses (docs/findings.md); an array that float16
+would round by more than `HALF_TOLERANCE` is stored in float32. Readers return float32 whatever a
+shard stores, so every format reads the same way.
 """
 from __future__ import annotations
 
@@ -36,14 +43,19 @@ import numpy as np
 from sumo_bridge.errors import SimulationError
 from sumo_bridge.types import stacked_states
 
-FORMAT_VERSION = 4
-READABLE_VERSIONS = (2, 3, 4)
-"""Format 2 lacks the final observations, 3 the human flags (read as none human); everything else
-reads them as before."""
+FORMAT_VERSION = 5
+READABLE_VERSIONS = (2, 3, 4, 5)
+"""Format 2 lacks the final observations, 3 the human flags (read as none human), 4 stores every
+float array in float32; everything else reads them as before."""
 ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes", "final_states", "final_status",
           "humans")
 STEP_ARRAYS = ARRAYS[:6]
 """The arrays with one row per step (the others: one per episode)."""
+HALF_ARRAYS = ("states", "route_pos", "actions", "final_states")
+"""Stored in float16 (format 5 on), read as float32."""
+HALF_TOLERANCE = 1 / 16
+"""The largest rounding a float16 array may carry [m, m/s, rad, m/s^2]: a position within 256 m of the
+junction, any speed, heading and acceleration of the suite's."""
 
 
 def arrays_of(version: int) -> tuple[str, ...]:
@@ -102,11 +114,22 @@ def write_shard(data: ShardData, folder: Path) -> str:
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     for name in ARRAYS:
-        np.save(tmp / f"{name}.npy", getattr(data, name), allow_pickle=False)
+        np.save(tmp / f"{name}.npy", _stored(name, getattr(data, name)), allow_pickle=False)
     digest = checksum_files(tmp)
     (tmp / "checksum").write_text(digest + "\n")
     os.replace(tmp, folder)
     return digest
+
+
+def _stored(name: str, values: np.ndarray) -> np.ndarray:
+    """The array as a shard stores it: `HALF_ARRAYS` in float16 where that rounds no value by more than
+    `HALF_TOLERANCE` (so, positions within 256 m of the junction), else as they are."""
+    if name not in HALF_ARRAYS:
+        return values
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float16's range: inf, rounded too far
+        half = values.astype(np.float16)
+        rounded_too_far = np.abs(half.astype(np.float64) - values) > HALF_TOLERANCE
+    return values if rounded_too_far.any() else half
 
 
 def write_json_atomic(obj: dict, path: Path) -> None:
@@ -144,6 +167,11 @@ def _check_manifest(manifest: object, path: Path) -> None:
         for key, kind in SHARD_KEYS.items():
             if not isinstance(entry, dict) or not isinstance(entry.get(key), kind):
                 raise DatasetError(f"{path} is damaged: shard {k} has no '{key}' ({kind.__name__})")
+
+
+def _read(name: str, stored: np.ndarray) -> np.ndarray:
+    """A copy of stored rows, float32 for `HALF_ARRAYS` whatever the format stored."""
+    return np.array(stored, dtype=np.float32) if name in HALF_ARRAYS else np.array(stored)
 
 
 class Dataset:
@@ -212,11 +240,12 @@ class Dataset:
         shard, row = self._locate(i)
         meta = shard["episodes"][row]
         lo, hi = int(meta["offset"]), int(meta["offset"]) + int(meta["length"])
-        out = {name: np.array(shard[name][lo:hi]) for name in STEP_ARRAYS}
+        out = {name: _read(name, shard[name][lo:hi]) for name in STEP_ARRAYS}
         out["meta"] = meta
         out["humans"] = self._humans(shard, row)
         if "final_states" in shard:
-            out["final_state"], out["final_status"] = np.array(shard["final_states"][row]), np.array(shard["final_status"][row])
+            out["final_state"] = _read("final_states", shard["final_states"][row])
+            out["final_status"] = np.array(shard["final_status"][row])
         return out
 
     @staticmethod

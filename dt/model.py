@@ -17,93 +17,17 @@ training sequence it is the same rule, so a rollout that keeps the keys and valu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sumo_bridge.errors import ConfigError
+from dt.config import BC_KIND, DT_KIND, FEATURES_PER_SLOT, BCConfig, DTConfig
 
-FEATURES_PER_SLOT = 10
-"""The paper's 6 state values, the route position, and a one-hot status (waiting, driving, left),
-normalised. A model's state input is these for every slot, then one human flag per slot (`with_humans`)."""
 HUMAN_WEIGHTS = ("human.weight",)
 """The weights that read the human flags (`HumanFlags`)."""
 NO_STEP = -(1 << 30)
 """Step index of an empty key/value cache entry: outside every window."""
-
-
-@dataclass(frozen=True)
-class DTConfig:
-    """Model size and inputs; the paper's is context_k=30, n_layer=12, n_head=8, n_embd=128."""
-
-    context_k: int = 20
-    """Time steps each token attends over (3 tokens each)."""
-    n_layer: int = 3
-    n_head: int = 4
-    n_embd: int = 128
-    dropout: float = 0.1
-    max_ep_len: int = 1500
-    """Largest time step index the timestep embedding knows (150 s at 0.1 s)."""
-    n_slots: int = 5
-    """Vehicle slots in a state; an action is one acceleration per slot."""
-    accel_limit_mps2: float = 1.5
-    past_actions: bool = True
-    """False: the action tokens keep their place but carry no acceleration (only their timestep), so
-    the model cannot predict an action by copying the previous one (a model that copies continues a
-    braking but never begins one; docs/findings.md)."""
-
-    state_encoder: str = "flat"
-    """How a state becomes its token. 'flat': one linear map of every slot's features at once (the
-    paper's). 'vehicles': each slot's features are embedded alike and pass through `vehicle_layers`
-    attention blocks in which the slots of one step attend to each other (shared weights, no order
-    among slots); the state token embeds their mean, and each slot's acceleration is read from the
-    state token's output together with that slot's own encoding. A rule learned for one pair of slots
-    then holds for every pair (docs/findings.md compares the two)."""
-    vehicle_layers: int = 2
-    vehicle_embd: int = 64
-    vehicle_heads: int = 4
-    action_horizon: int = 1
-    """Steps of accelerations read from each state token: the model is trained to predict those of
-    steps t .. t+H-1 (an action chunk, every step of it in the loss). 1 is the paper's: the next
-    action only."""
-    ensemble_age_weight: float = 0.3
-    """With action_horizon > 1 a rollout commands, at step t, a weighted mean of what each of the last
-    H chunks predicted for step t; the prediction made `age` steps earlier weighs
-    exp(ensemble_age_weight * age), so > 0 favours the older ones and 0 is a plain mean (per step).
-    docs/findings.md has how the weight was chosen."""
-
-    def __post_init__(self) -> None:
-        if self.action_horizon < 1:
-            raise ConfigError(f"model.action_horizon must be >= 1, got {self.action_horizon}")
-        if not math.isfinite(self.ensemble_age_weight):
-            raise ConfigError(f"model.ensemble_age_weight must be a number, got {self.ensemble_age_weight}")
-        if self.state_encoder not in ("flat", "vehicles"):
-            raise ConfigError(f"model.state_encoder must be flat or vehicles, got '{self.state_encoder}'")
-        for name in ("vehicle_layers", "vehicle_embd", "vehicle_heads"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"model.{name} must be >= 1, got {getattr(self, name)}")
-        if self.vehicle_embd % self.vehicle_heads:
-            raise ConfigError(f"model.vehicle_embd ({self.vehicle_embd}) must be a multiple of "
-                              f"model.vehicle_heads ({self.vehicle_heads})")
-        for name in ("context_k", "n_layer", "n_head", "n_embd", "max_ep_len", "n_slots"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"model.{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_embd % self.n_head:
-            raise ConfigError(f"model.n_embd ({self.n_embd}) must be a multiple of model.n_head ({self.n_head})")
-        if not 0 <= self.dropout < 1:
-            raise ConfigError(f"model.dropout must be in [0, 1), got {self.dropout}")
-
-    @property
-    def state_dim(self) -> int:
-        """Normalised features of a state (the normaliser's width)."""
-        return self.n_slots * FEATURES_PER_SLOT
-
-    @property
-    def input_dim(self) -> int:
-        """A state as the model reads it: the features, then a human flag per slot (`with_humans`)."""
-        return self.state_dim + self.n_slots
 
 
 DROPOUT_BITS = 15
@@ -391,35 +315,6 @@ class KVCache:
             new_layer[:n] = old_layer
 
 
-@dataclass(frozen=True)
-class BCConfig:
-    """The behaviour-cloning MLP: `history_steps` states in, one acceleration per slot out."""
-
-    history_steps: int = 10
-    """States of the steps t-H+1 .. t the MLP sees (zeros before an episode's first)."""
-    hidden: int = 256
-    layers: int = 3
-    """Hidden layers of `hidden` units each (GELU)."""
-    dropout: float = 0.1
-    n_slots: int = 5
-    accel_limit_mps2: float = 1.5
-
-    def __post_init__(self) -> None:
-        for name in ("history_steps", "hidden", "layers", "n_slots"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"bc.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 <= self.dropout < 1:
-            raise ConfigError(f"bc.dropout must be in [0, 1), got {self.dropout}")
-
-    # What training and rollouts read of a model's config, with the meaning they have for the DT.
-    context_k = property(lambda self: self.history_steps)
-    action_horizon = 1
-    ensemble_age_weight = 0.0
-
-    state_dim = DTConfig.state_dim
-    input_dim = DTConfig.input_dim
-
-
 class BehaviourCloning(nn.Module):
     def __init__(self, cfg: BCConfig) -> None:
         super().__init__()
@@ -476,7 +371,6 @@ class StateCache:
         self.states[:old.rows] = old.states
 
 
-DT_KIND, BC_KIND = "dt", "bc"
 MODEL_KINDS = {DT_KIND: (DTConfig, DecisionTransformer), BC_KIND: (BCConfig, BehaviourCloning)}
 """A saved model's `kind` -> its config and model classes."""
 

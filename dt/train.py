@@ -23,66 +23,11 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from dt.config import TrainConfig, copy_model, model_folder, window_steps
 from dt.dataset import Dataset
 from dt.model import (DT_KIND, HUMAN_WEIGHTS, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features,
                       use_fused_kernels, with_humans)
 from sumo_bridge.errors import ConfigError, SimulationError
-
-
-MAX_BATCH = 65_536
-"""Windows per training batch at most: a batch is built in memory at once."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation; the paper trains 50 iterations x 10,000 steps."""
-
-    iterations: int = 10
-    """A finished or interrupted run may be continued with a larger count (same weights as a run that
-    asked for it from the start)."""
-    steps_per_iteration: int = 500
-    batch_size: int = 64
-    learning_rate: float = 1e-4
-    weight_decay: float = 1e-4
-    warmup_steps: int = 500
-    grad_clip: float = 0.25
-    seed: int = 0
-    return_scale: float = 1000.0
-    """Returns-to-go are divided by this before they enter the model."""
-    device: str = "auto"
-    """'auto' (CUDA with bf16 autocast when present, else CPU), 'cpu' or 'cuda'."""
-    torch_threads: int = 0
-    """CPU threads for torch; 0 leaves torch's default."""
-    normalisation_episodes: int = 2000
-    """State statistics come from the first this-many episodes of the dataset."""
-    sequence_steps: int = 0
-    """Steps per training sequence; 0: twice the model's context. The sliding-window attention makes a
-    sequence longer than the context train every position of it, each with its own window."""
-    change_weight: float = 1.0
-    """Loss weight of the (step, slot) entries where the expert's acceleration changes by more than
-    0.3 m/s^2 from its previous step: the decisions (start braking, start accelerating) that copying the
-    recent past cannot predict. 1: every entry alike."""
-    precision: str = "auto"
-    """'auto' (bf16 autocast on CUDA, and on a CPU with bf16 instructions; float32 otherwise), 'bf16'
-    or 'fp32'. Rollouts always run in float32."""
-
-    def __post_init__(self) -> None:
-        for name in ("iterations", "steps_per_iteration", "batch_size"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if self.batch_size > MAX_BATCH:
-            raise ConfigError(f"train.batch_size must be at most {MAX_BATCH:,} (a batch is built in memory), "
-                              f"got {self.batch_size:,}")
-        if self.learning_rate <= 0 or self.return_scale <= 0 or self.grad_clip <= 0:
-            raise ConfigError("train.learning_rate, train.return_scale and train.grad_clip must be > 0")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"train.device must be auto, cpu or cuda, got '{self.device}'")
-        if self.precision not in ("auto", "bf16", "fp32"):
-            raise ConfigError(f"train.precision must be auto, bf16 or fp32, got '{self.precision}'")
-        if self.change_weight < 1:
-            raise ConfigError(f"train.change_weight must be >= 1, got {self.change_weight}")
-        if self.sequence_steps < 0:
-            raise ConfigError(f"train.sequence_steps must be >= 0, got {self.sequence_steps}")
 
 
 def uses_bf16(device: torch.device, precision: str) -> bool:
@@ -198,12 +143,6 @@ class StepClock:
                      f"{self.timed} steps")
 
 
-def window_steps(model_cfg: DTConfig, cfg: TrainConfig) -> int:
-    """Steps per training window: the sequence fed to the model and the action_horizon - 1 steps after
-    it whose actions end its last chunks."""
-    return (cfg.sequence_steps or 2 * model_cfg.context_k) + model_cfg.action_horizon - 1
-
-
 def chunks(x: torch.Tensor, h: int) -> torch.Tensor:
     """(B, n + h - 1, S) per-step values -> (B, n, h, S): at step t those of steps t .. t+h-1."""
     return x.unfold(1, h, 1).transpose(-1, -2)
@@ -264,39 +203,12 @@ def save_checkpoint(folder: Path, model: torch.nn.Module, opt: torch.optim.Optim
     shutil.rmtree(old, ignore_errors=True)
 
 
-def copy_model(source: Path, dest: Path, target_return: float | None = None) -> None:
-    """Copy the model of a checkpoint folder (weights and model.json, not the optimiser) to `dest`,
-    replacing what is there, with `target_return` as its rollouts' default initial return-to-go if
-    given; a copy interrupted half-way is never found at `dest`."""
-    tmp = dest.with_name(dest.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for name in ("model.json", "model.safetensors"):
-        shutil.copy(source / name, tmp / name)
-    if target_return is not None:
-        meta = json.loads((tmp / "model.json").read_text())
-        meta["normaliser"]["target_return"] = float(target_return)
-        (tmp / "model.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
-    shutil.rmtree(dest, ignore_errors=True)
-    os.replace(tmp, dest)
-
-
 def _jsonable(value):
     if isinstance(value, (np.integer,)):
         return int(value)
     if isinstance(value, (np.floating,)):
         return float(value)
     raise TypeError(f"cannot store {type(value).__name__} in a checkpoint")
-
-
-def model_folder(path: Path | str) -> Path:
-    """The folder of a run's model: `selected/` when a model was chosen among its iterations, else
-    `checkpoint/` (the last iteration's); a path that is neither a run is taken as a model folder."""
-    path = Path(path)
-    for name in ("selected", "checkpoint"):
-        if (path / name / "model.json").is_file():
-            return path / name
-    return path / "checkpoint" if (path / "checkpoint").is_dir() else path
 
 
 def load_model(path: Path | str, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, Normaliser, dict]:

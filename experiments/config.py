@@ -25,8 +25,7 @@ from experiments.selection import SelectionConfig
 from experiments.simulate import MAX_SCENARIOS
 from experiments.tables import TABLES, needed_settings, needs_every_share
 from networks import NETWORKS
-from dt.model import DT_KIND, BCConfig, DTConfig
-from dt.train import TrainConfig
+from dt.config import DT_KIND, BCConfig, DTConfig, TrainConfig
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig

@@ -24,8 +24,7 @@ import numpy as np
 from aim.manager import AimConfig
 from dt.dataset import (EPISODE_DTYPE, FORMAT_VERSION, SOURCES, STEP_ARRAYS, Dataset, DatasetError, ShardData,
                         final_arrays, verify_shard, write_json_atomic, write_shard)
-from dt.model import DTConfig
-from dt.train import TrainConfig, fine_tune, train, window_steps
+from dt.config import DTConfig, TrainConfig, window_steps
 from experiments.process import WorkerPool
 from experiments.registry import LABELLER, check_names, make_controller
 from experiments.selection import SelectionConfig, select_model
@@ -234,6 +233,8 @@ def train_with_dagger(model_cfg: DTConfig, train_cfg: TrainConfig, dagger: Dagge
     """Offline training (resumed if begun), then either the choice of the model among its iterations
     (`selection`) or the DAgger rounds not yet done, their rollouts in `workers` local processes or
     `pool`'s workers; returns the model info."""
+    from dt.train import fine_tune, train  # torch, only where a model is trained
+
     if selection.scenarios and dagger.rounds:
         raise ConfigError("selection and dagger cannot be combined: DAgger fine-tunes the last iteration's model; "
                           "set selection.scenarios or dagger.rounds to 0")

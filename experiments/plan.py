@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from dt.model import DT_KIND
+from dt.config import DT_KIND
 from experiments.registry import traits
 from experiments.simulate import SimulateJob
 

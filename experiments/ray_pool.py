@@ -226,7 +226,7 @@ def _shipped_files(path: Path) -> list[Path]:
         return [path]
     if not path.is_dir():
         raise ConfigError(f"not found: {path}")
-    from dt.train import model_folder
+    from dt.config import model_folder
 
     return [p for p in sorted(model_folder(path).iterdir()) if p.is_file()]
 

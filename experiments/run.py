@@ -34,7 +34,7 @@ import pandas as pd
 import yaml
 
 from dt.dataset import EXPERT_SOURCE, write_json_atomic
-from dt.model import BC_KIND, DT_KIND
+from dt.config import BC_KIND, DT_KIND
 from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
 from experiments.plan import Evaluation, evaluations, model_kinds, model_stage

@@ -36,7 +36,7 @@ from pathlib import Path
 import pandas as pd
 
 from dt.dataset import write_json_atomic
-from dt.train import copy_model
+from dt.config import copy_model
 from experiments.registry import LEARNED
 from experiments.process import WorkerPool
 from experiments.simulate import SimulateJob, given_or_own, simulate

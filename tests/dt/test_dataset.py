@@ -120,3 +120,77 @@ def test_a_format_3_dataset_reads_with_nobody_human(tiny, tmp_path):
     data = Dataset(old)
     assert data.episode(2)["humans"].tolist() == [0] * 5 and "final_state" in data.episode(2)
     assert not data.windows(k=5, batch=8, rng=np.random.default_rng(0))["humans"].any()
+
+
+def _one_shard(folder, states: np.ndarray, route_pos: np.ndarray, actions: np.ndarray):
+    """A dataset of one episode of len(states) steps, written by the suite's shard writer."""
+    from dt.dataset import EPISODE_DTYPE, FORMAT_VERSION, SOURCES, ShardData, write_json_atomic, write_shard
+
+    n = len(states)
+    episodes = np.zeros(1, EPISODE_DTYPE)
+    episodes[0] = (0, n, 0, SOURCES["aim"], 0, 0, float(n))
+    shard = ShardData(states, np.ones((n, 5), np.int8), route_pos, actions, np.ones(n, np.float32),
+                      np.arange(n, dtype=np.int32), episodes, states[-1:].copy(), np.full((1, 5), 2, np.int8),
+                      np.zeros((1, 5), np.uint8))
+    digest = write_shard(shard, folder / "s")
+    write_json_atomic({"format_version": FORMAT_VERSION,
+                       "shards": [{"name": "s", "source": "aim", "episodes": 1, "checksum": digest}]},
+                      folder / "manifest.json")
+    return Dataset(folder)
+
+
+def test_states_route_positions_and_actions_are_stored_in_float16_and_read_as_float32(tmp_path):
+    rng = np.random.default_rng(3)
+    states = rng.uniform(-100, 100, (40, 5, 6)).astype(np.float32)
+    route_pos = rng.uniform(0, 200, (40, 5)).astype(np.float32)
+    actions = rng.uniform(-1.5, 1.5, (40, 5)).astype(np.float32)
+    data = _one_shard(tmp_path, states, route_pos, actions)
+    for name in ("states", "route_pos", "actions", "final_states"):
+        assert np.load(tmp_path / "s" / f"{name}.npy").dtype == np.float16, name
+    ep = data.episode(0)
+    for name, original, bound in (("states", states, 1 / 32), ("route_pos", route_pos, 1 / 16),
+                                  ("actions", actions, 1 / 2048)):
+        assert ep[name].dtype == np.float32
+        error = np.abs(ep[name] - original)
+        assert error.max() <= bound and error.max() > 0, name  # rounded, within float16's step there
+    assert ep["final_state"].dtype == np.float32 and np.abs(ep["final_state"] - states[-1]).max() <= 1 / 32
+    w = data.windows(k=8, batch=4, rng=np.random.default_rng(0))
+    assert all(w[name].dtype == np.float32 for name in ("states", "route_pos", "actions"))
+
+
+def test_an_array_float16_would_round_too_far_is_stored_as_it_is(tmp_path):
+    states = np.zeros((10, 5, 6), np.float32)
+    states[:, :, 0] = 300.1  # beyond 256 m float16's step is 0.25 m
+    data = _one_shard(tmp_path, states, np.full((10, 5), 1e5, np.float32), np.zeros((10, 5), np.float32))
+    assert np.load(tmp_path / "s" / "states.npy").dtype == np.float32
+    assert np.load(tmp_path / "s" / "route_pos.npy").dtype == np.float32  # beyond float16's range
+    assert np.load(tmp_path / "s" / "actions.npy").dtype == np.float16
+    ep = data.episode(0)
+    assert np.array_equal(ep["states"], states) and np.all(ep["route_pos"] == 1e5)
+
+
+def test_a_format_4_dataset_of_float32_arrays_reads_the_same(tiny, tmp_path):
+    import json
+    import shutil
+
+    from dt.dataset import HALF_ARRAYS, checksum_files
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    for entry in manifest["shards"]:  # as format 4 wrote them: float32
+        shard = old / entry["name"]
+        for name in HALF_ARRAYS:
+            np.save(shard / f"{name}.npy", np.load(shard / f"{name}.npy").astype(np.float32))
+        entry["checksum"] = checksum_files(shard)
+        (shard / "checksum").write_text(entry["checksum"] + "\n")
+    manifest["format_version"] = 4
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    new, four = Dataset(tiny), Dataset(old)
+    for i in (0, 7, 14):
+        a, b = new.episode(i), four.episode(i)
+        for name in ("states", "route_pos", "actions", "final_state", "status", "rewards"):
+            assert a[name].dtype == b[name].dtype and np.array_equal(a[name], b[name]), name
+    rng = lambda: np.random.default_rng(5)
+    wa, wb = new.windows(6, 16, rng()), four.windows(6, 16, rng())
+    assert all(np.array_equal(wa[k], wb[k]) for k in wa)

@@ -152,7 +152,7 @@ def test_a_run_from_before_a_setting_existed_resumes_when_the_setting_is_at_its_
 
 
 def test_a_model_with_action_chunks_trains_and_its_windows_reach_the_steps_ahead(setup, tmp_path):
-    from dt.train import TrainConfig, window_steps
+    from dt.config import TrainConfig, window_steps
 
     cfg, data = setup
     chunked = tmp_path / "chunked.yaml"
@@ -177,7 +177,8 @@ def test_a_missing_dataset_is_one_line(setup, tmp_path):
 
 
 def test_on_a_cpu_training_keeps_the_cheap_masks_and_the_clock_speaks_once():
-    from dt.model import DecisionTransformer, DTConfig
+    from dt.config import DTConfig
+    from dt.model import DecisionTransformer
     from dt.train import StepClock, for_training, to_device
 
     cpu = torch.device("cpu")

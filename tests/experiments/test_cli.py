@@ -95,3 +95,16 @@ def test_more_workers_than_cores_is_said_in_one_warning_and_the_run_goes_on(tmp_
     assert warning == (f"intersect: warning: --workers {cores + 50} is more than the {cores} cores here; the extra "
                        f"SUMO processes only compete for them")
     assert len(pd.read_csv(tmp_path / "out" / "episodes.csv")) == 3
+
+
+def test_the_command_line_and_its_workers_start_without_torch():
+    """A run that drives no model loads no torch, in the parent or in a spawned worker (which imports
+    the parent's main module): torch is a few seconds of start-up per process."""
+    import subprocess
+    import sys
+
+    code = ("import sys, experiments.cli, experiments.simulate, experiments.generate, experiments.run; "
+            "print(sorted(m for m in ('torch', 'dt.model', 'dt.train', 'dt.policy') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
