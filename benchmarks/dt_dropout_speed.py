@@ -20,8 +20,9 @@ import time
 import torch
 
 import dt.model
+from dt.config import window_steps
 from dt.model import DecisionTransformer
-from dt.train import uses_bf16, window_steps
+from dt.train import uses_bf16
 from dt_training_speed import batches, step_ours  # this folder is on sys.path when run as a script
 from experiments.config import load_experiment
 

@@ -31,7 +31,8 @@ def as_format_5(data: Dataset, out: Path) -> Dataset:
     for entry, shard in zip(data.manifest["shards"], data.shards):
         digest = write_shard(ShardData(*(np.asarray(shard[name]) for name in ARRAYS)), out / entry["name"])
         entries.append({**entry, "checksum": digest})
-    write_json_atomic({**data.manifest, "format_version": FORMAT_VERSION, "shards": entries}, out / "manifest.json")
+    manifest = {**data.manifest, "format_version": FORMAT_VERSION, "shards": entries}
+    write_json_atomic(manifest, out / "manifest.json")
     return Dataset(out)
 
 
@@ -54,7 +55,8 @@ def main() -> None:
     cfg = load_experiment(args.config)
     data = Dataset(args.dataset)
     if data.version != 4:
-        p.error(f"{args.dataset} is format {data.version}; this compares a format-4 dataset (float32) with format 5")
+        p.error(f"{args.dataset} is format {data.version}; this compares a format-4 dataset (float32) with "
+                f"format 5")
     t = replace(cfg.train, iterations=1, steps_per_iteration=args.steps) if args.steps else cfg.train
     with tempfile.TemporaryDirectory() as tmp:
         half = as_format_5(data, Path(tmp) / "format5")
@@ -66,16 +68,19 @@ def main() -> None:
                       progress=False)
                 loss[name] = last_losses(out)
                 shutil.rmtree(out)
-            print(f"seed {seed}: mean loss of the last 100 of {ts.iterations * ts.steps_per_iteration} steps: "
+            steps = ts.iterations * ts.steps_per_iteration
+            print(f"seed {seed}: mean loss of the last 100 of {steps} steps: "
                   f"float32 {loss['float32']:.7f}, float16 {loss['float16']:.7f}, "
                   f"ratio {loss['float16'] / loss['float32']:.6f}", flush=True)
         for name in HALF_ARRAYS:
-            x, y = (np.concatenate([np.asarray(s[name], dtype=np.float32) for s in d.shards]) for d in (data, half))
+            x, y = (np.concatenate([np.asarray(s[name], dtype=np.float32) for s in d.shards])
+                    for d in (data, half))
             err = np.abs(y - x)
             print(f"{name}: largest |value| {np.abs(x).max():.2f}, rounding error largest {err.max():.4f}, "
                   f"mean {err.mean():.5f}")
         before, after = size_per_episode(data), size_per_episode(half)
-        print(f"bytes per episode on disk: {before:,.0f} float32, {after:,.0f} format 5 ({after / before:.2f} x)")
+        print(f"bytes per episode on disk: {before:,.0f} float32, {after:,.0f} format 5 "
+              f"({after / before:.2f} x)")
 
 
 if __name__ == "__main__":

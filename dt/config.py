@@ -21,6 +21,7 @@ FEATURES_PER_SLOT = 10
 """The paper's 6 state values, the route position, and a one-hot status (waiting, driving, left),
 normalised. A model's state input is these for every slot, then one human flag per slot (`with_humans`)."""
 
+
 @dataclass(frozen=True)
 class DTConfig:
     """Model size and inputs; the paper's is context_k=30, n_layer=12, n_head=8, n_embd=128."""
@@ -124,7 +125,6 @@ class BCConfig:
 
 MAX_BATCH = 65_536
 """Windows per training batch at most: a batch is built in memory at once."""
-
 
 
 @dataclass(frozen=True)

@@ -28,8 +28,6 @@ HUMAN_WEIGHTS = ("human.weight",)
 """The weights that read the human flags (`HumanFlags`)."""
 NO_STEP = -(1 << 30)
 """Step index of an empty key/value cache entry: outside every window."""
-
-
 DROPOUT_BITS = 15
 """Random bits per dropout decision (p is rounded to a multiple of 2^-15)."""
 

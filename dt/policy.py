@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dt.model import BC_KIND, DT_KIND, state_features, with_humans
-from dt.config import model_folder
+from dt.config import BC_KIND, DT_KIND, model_folder
+from dt.model import state_features, with_humans
 from dt.train import load_model
 from sumo_bridge.errors import ConfigError, SimulationError
 from sumo_bridge.types import DRIVING, LEFT, EpisodeContext, Observation, stacked_states

@@ -23,10 +23,10 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from dt.config import TrainConfig, copy_model, model_folder, window_steps
+from dt.config import DT_KIND, BCConfig, DTConfig, TrainConfig, copy_model, model_folder, window_steps
 from dt.dataset import Dataset
-from dt.model import (DT_KIND, HUMAN_WEIGHTS, MODEL_KINDS, BCConfig, DTConfig, build_model, kind_of, state_features,
-                      use_fused_kernels, with_humans)
+from dt.model import (HUMAN_WEIGHTS, MODEL_KINDS, build_model, kind_of, state_features, use_fused_kernels,
+                      with_humans)
 from sumo_bridge.errors import ConfigError, SimulationError
 
 

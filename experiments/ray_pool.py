@@ -34,7 +34,7 @@ SHIPPED_FIELDS = ("model_path", "net_path")
 """Fields of a task's dataclass arguments that name a file or folder on the driver's disk. The driver
 sends their content once per pool (Ray's object store); each worker keeps a copy under its temporary
 folder, and the task reads that instead. A model path sends only its model folder's files
-(`dt.train.model_folder`), not the run's other iterations."""
+(`dt.config.model_folder`), not the run's other iterations."""
 SHIPPED_PREFIX = "ray-shipped:"
 ACTOR_RETRIES = 3
 """Times a task is handed to another actor when its actor is gone for good (Ray restarts it first)."""

@@ -36,7 +36,7 @@ def write(cfg: ExperimentConfig, out: Path, frames: dict, model: Path, runner) -
              f"{cfg.bc.history_steps} states trained on the same data with the same steps. Lengths in s; a "
              f"single interaction ends at a collision.", ""]
     for name, table in tables.items():
-        lines += [f"## {TABLES[name].title}", "", format_table(table.fillna("")), ""]
+        lines += [f"## {TABLES[name].title}", "", format_table(table), ""]
     if figures:
         lines += ["## Figures", ""] + [f"- `{f}`" for f in figures] + [""]
     if runner.log:

@@ -42,10 +42,11 @@ def summary_table(episodes: pd.DataFrame) -> pd.DataFrame:
 
 
 def format_table(table: pd.DataFrame) -> str:
-    """A markdown table, without needing the tabulate package."""
+    """A markdown table, without needing the tabulate package; a missing value is an empty cell."""
     cols = list(table.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    lines += ["| " + " | ".join("" if v != v else str(v) for v in row) + " |" for row in table.itertuples(index=False)]
+    lines += ["| " + " | ".join("" if v is None or v != v else str(v) for v in row) + " |"
+              for row in table.itertuples(index=False)]
     return "\n".join(lines)
 
 

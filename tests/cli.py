@@ -29,8 +29,10 @@ def intersect_in_background(*args: str) -> subprocess.Popen:
 
 
 def intersect_here(*args: str) -> subprocess.CompletedProcess:
-    """`intersect ARGS` in this process, for the errors that refuse a command before it starts work:
-    the same exit status and output as `intersect`, without a new interpreter per case."""
+    """`intersect ARGS` in this process: the same exit status and output as `intersect`, without a new
+    interpreter and its imports (torch, matplotlib: several seconds) per call. For the errors that refuse
+    a command, and for whole commands whose process does not matter to the test (not signals, not what a
+    fresh process imports)."""
     from experiments import cli
 
     out, err = io.StringIO(), io.StringIO()

@@ -19,3 +19,14 @@ def make_env():
         return _CACHE[key]
 
     return make
+
+
+@pytest.fixture(scope="session")
+def sumo_pool():
+    """Two SUMO worker processes for the session (per test process): the tests that simulate many
+    scenarios share them, as `intersect run` shares its pool across evaluations, instead of starting
+    two processes, their imports and SUMO sessions per call."""
+    from experiments.simulate import worker_pool
+
+    with worker_pool(2) as pool:
+        yield pool

@@ -102,10 +102,10 @@ def test_the_paper_preset_keeps_the_buffers_and_drops_the_offers():
                                                  ("aim-fcfs", 12), ("aim-replan", 3), ("aim-replan", 5),
                                                  ("aim-replan", 8)])
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
-def test_aim_is_collision_free_and_never_stuck(network, vehicles, controller):
+def test_aim_is_collision_free_and_never_stuck(network, vehicles, controller, sumo_pool):
     job = SimulateJob(controller=controller, scenarios=60, seed=11, env=EnvConfig(network=network),
                       scenario=ScenarioConfig(n_vehicles=vehicles))
-    episodes, _ = simulate(job, workers=2, progress=False)
+    episodes, _ = simulate(job, progress=False, pool=sumo_pool)
     assert episodes["collision"].sum() == 0
     assert not episodes["stuck"].any() and (episodes["vehicles_left"] == vehicles).all()
     assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
@@ -168,13 +168,13 @@ def test_a_gentler_approach_brakes_gently_and_stays_collision_free(controller):
 
 @pytest.mark.sumo
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
-def test_offers_bring_aim_within_15_percent_of_the_optimal_schedule(network):
+def test_offers_bring_aim_within_15_percent_of_the_optimal_schedule(network, sumo_pool):
     # The same scenarios under the optimal schedule, AIM with offers and the paper's AIM: offers answer
     # a refusal with a later arrival, so fewer vehicles stop and episodes end sooner.
     rows = {}
     for controller in ("optimal", "aim", "aim-fcfs"):
         job = SimulateJob(controller=controller, scenarios=60, seed=4, env=EnvConfig(network=network))
-        episodes, _ = simulate(job, workers=2, progress=False)
+        episodes, _ = simulate(job, progress=False, pool=sumo_pool)
         assert episodes["collision"].sum() == 0
         rows[controller] = episodes
     ratio = rows["aim"]["length_s"].mean() / rows["optimal"]["length_s"].mean()

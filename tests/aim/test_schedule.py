@@ -72,10 +72,10 @@ def test_position_plan_meets_the_line_at_the_scheduled_time(four_way):
 
 @pytest.mark.sumo
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
-def test_executed_schedule_is_collision_free_and_beats_aim(network):
+def test_executed_schedule_is_collision_free_and_beats_aim(network, sumo_pool):
     kw = dict(scenarios=40, seed=2, env=EnvConfig(network=network), scenario=ScenarioConfig(n_vehicles=5))
-    opt, _ = simulate(SimulateJob(controller="optimal", **kw), workers=2, progress=False)
-    aim, _ = simulate(SimulateJob(controller="aim", **kw), workers=2, progress=False)
+    opt, _ = simulate(SimulateJob(controller="optimal", **kw), progress=False, pool=sumo_pool)
+    aim, _ = simulate(SimulateJob(controller="aim", **kw), progress=False, pool=sumo_pool)
     assert opt["collision"].sum() == 0 and not opt["stuck"].any()
     assert opt["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
     assert opt["length_s"].mean() < aim["length_s"].mean()

@@ -6,8 +6,9 @@ from dataclasses import replace
 import pytest
 import torch
 
-from dt.model import (HUMAN_WEIGHTS, BCConfig, BehaviourCloning, DecisionTransformer, DTConfig, KVCache, dropout,
-                      keep_mask, split_humans, state_features, use_fused_kernels, window_mask, with_humans)
+from dt.config import BCConfig, DTConfig
+from dt.model import (HUMAN_WEIGHTS, BehaviourCloning, DecisionTransformer, KVCache, dropout, keep_mask,
+                      split_humans, state_features, use_fused_kernels, window_mask, with_humans)
 from dt.train import chunks, masked_mse
 from sumo_bridge.errors import ConfigError
 

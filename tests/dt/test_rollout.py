@@ -9,7 +9,7 @@ from experiments.config import load_experiment
 from experiments.generate import generate
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.types import DRIVING
-from tests.cli import intersect, intersect_here
+from tests.cli import intersect_here
 
 pytestmark = pytest.mark.sumo
 
@@ -37,8 +37,8 @@ def trained(tmp_path, extra: str):
     cfg.write_text(CONFIG + extra)
     generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
     run = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out",
+                          str(run), "--no-progress").returncode == 0
     return cfg, run
 
 
@@ -64,21 +64,25 @@ def late_commands(model, scenarios: int, batch: int, from_s: float) -> list[tupl
 @pytest.mark.slow
 @pytest.mark.parametrize("encoder", ["flat", "vehicles"])
 def test_train_then_simulate_end_to_end(tmp_path, encoder):
+    """Either encoder trains and drives SUMO; the rest of the path (workers, the filter, imitation) does not
+    depend on the encoder, so it runs with the flat one."""
     cfg, run = trained(tmp_path, f"  state_encoder: {encoder}\n  vehicle_embd: 8\n  vehicle_heads: 2\n")
     outs = []
-    for workers in ("1", "2"):
+    for workers in ("1", "2") if encoder == "flat" else ("1",):
         out = tmp_path / f"sim{workers}"
-        done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "6", "--batch", "3",
-                         "--workers", workers, "--out", str(out), "--no-progress")
+        done = intersect_here("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "6",
+                              "--batch", "3", "--workers", workers, "--out", str(out), "--no-progress")
         assert done.returncode == 0, done.stderr
         outs.append((out / "episodes.csv").read_bytes())
     episodes = pd.read_csv(tmp_path / "sim1" / "episodes.csv")
     assert len(episodes) == 6 and (episodes["controller"] == "dt").all()
     assert episodes["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
+    if encoder != "flat":
+        return
     assert outs[0] == outs[1]  # a batch is fixed by --batch, so results do not depend on the workers
     filtered = tmp_path / "filtered"  # the barely trained model is an adversary for the filter
-    done = intersect("simulate", "--controller", "dt+filter", "--model", str(run), "--scenarios", "6", "--batch", "3",
-                     "--out", str(filtered), "--no-progress")
+    done = intersect_here("simulate", "--controller", "dt+filter", "--model", str(run), "--scenarios", "6",
+                          "--batch", "3", "--out", str(filtered), "--no-progress")
     assert done.returncode == 0, done.stderr
     behind = pd.read_csv(filtered / "episodes.csv")
     assert not behind["collision"].any() and behind["interventions"].notna().all()
@@ -86,7 +90,7 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
     if behind["stuck"].any():  # only where the model itself holds a vehicle still, which the filter leaves be
         late = late_commands(run, scenarios=6, batch=3, from_s=100.0)
         assert late and all(out >= min(proposed, 0.0) - 1e-9 for proposed, out in late)
-    done = intersect("imitation", "--model", str(run), "--config", str(cfg), "--scenarios", "2")
+    done = intersect_here("imitation", "--model", str(run), "--config", str(cfg), "--scenarios", "2")
     assert done.returncode == 0, done.stderr
     header, _, row = done.stdout.strip().splitlines()
     values = dict(zip(header.strip("| ").split(" | "), row.strip("| ").split(" | ")))
@@ -94,22 +98,23 @@ def test_train_then_simulate_end_to_end(tmp_path, encoder):
 
 
 def test_behaviour_cloning_trains_on_the_same_pipeline_and_drives_sumo(tmp_path):
-    from dt.model import BCConfig, BehaviourCloning
+    from dt.config import BCConfig
+    from dt.model import BehaviourCloning
     from dt.train import load_model
 
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(CONFIG + "bc:\n  history_steps: 4\n  hidden: 16\n  layers: 1\n")
     generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
     run = tmp_path / "bc"
-    done = intersect("train", "--bc", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress")
+    done = intersect_here("train", "--bc", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out",
+                          str(run), "--no-progress")
     assert done.returncode == 0, done.stderr
     model, _, info = load_model(run)
     assert info["kind"] == "bc" and isinstance(model, BehaviourCloning)
     assert model.cfg == BCConfig(history_steps=4, hidden=16, layers=1) and info["iterations_done"] == 1
     out = tmp_path / "sim"
-    done = intersect("simulate", "--controller", "bc", "--model", str(run), "--scenarios", "4", "--batch", "2",
-                     "--out", str(out), "--no-progress")
+    done = intersect_here("simulate", "--controller", "bc", "--model", str(run), "--scenarios", "4",
+                          "--batch", "2", "--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     episodes = pd.read_csv(out / "episodes.csv")
     assert len(episodes) == 4 and (episodes["controller"] == "bc").all()
@@ -177,8 +182,9 @@ def test_a_chunk_model_commands_the_weighted_mean_of_what_its_chunks_predicted_f
     accels = []
     for weight in ("0.5", "-60"):
         out = tmp_path / f"sim{weight}"
-        done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "2", "--batch", "2",
-                         "--ensemble-age-weight", weight, "--trajectories", "--out", str(out), "--no-progress")
+        done = intersect_here("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "2",
+                              "--batch", "2", "--ensemble-age-weight", weight, "--trajectories", "--out",
+                              str(out), "--no-progress")
         assert done.returncode == 0, done.stderr
         accels.append(pd.read_csv(out / "trajectories.csv")["accel_mps2"].dropna().to_numpy())
     assert len(accels[0]) != len(accels[1]) or not np.allclose(accels[0], accels[1])  # the option reaches the policy
@@ -200,8 +206,8 @@ def test_a_model_trained_on_mixed_traffic_learns_from_the_human_flags_and_reads_
     assert inputs.shape == (2, 55) and inputs[:, 50:].tolist() == [[0] * 5, [1, 0, 0, 1, 0]]
     assert torch.equal(inputs[0, :50], inputs[1, :50])
     out = tmp_path / "sim"
-    done = intersect("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "4", "--batch", "2",
-                     "--human-share", "0.5", "--out", str(out), "--no-progress")
+    done = intersect_here("simulate", "--controller", "dt", "--model", str(run), "--scenarios", "4",
+                          "--batch", "2", "--human-share", "0.5", "--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     assert pd.read_csv(out / "episodes.csv")["humans"].sum() > 0
 

@@ -84,8 +84,8 @@ def test_without_a_terminal_progress_is_a_line_per_iteration_not_bar_redraws(set
 def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
     cfg, data = setup
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(whole),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(whole),
+                          "--no-progress").returncode == 0
     proc = intersect_in_background("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut),
                                    "--no-progress")
     deadline = time.time() + 120
@@ -93,7 +93,8 @@ def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    again = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut), "--no-progress")
+    again = intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(cut),
+                           "--no-progress")
     assert again.returncode == 0, again.stderr
     assert_same_run(whole, cut)
 
@@ -101,11 +102,12 @@ def test_an_interrupted_run_resumes_to_the_same_weights(setup, tmp_path):
 def test_resuming_with_another_config_is_refused(setup, tmp_path):
     cfg, data = setup
     out = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
+                          "--no-progress").returncode == 0
     other = tmp_path / "other.yaml"
     other.write_text(TRAIN.replace("n_embd: 16", "n_embd: 32"))
-    done = intersect("train", "--config", str(other), "--dataset", str(data), "--out", str(out), "--no-progress")
+    done = intersect_here("train", "--config", str(other), "--dataset", str(data), "--out", str(out),
+                          "--no-progress")
     assert done.returncode == 2 and "different config" in done.stderr and "model" in done.stderr
 
 
@@ -117,12 +119,14 @@ def test_more_iterations_continue_a_finished_run_to_the_weights_of_a_longer_one(
     longer.write_text(TRAIN.replace("iterations: 3", "iterations: 4"))
     whole, grown = tmp_path / "whole", tmp_path / "grown"
     for config, out in ((longer, whole), (short, grown), (cfg, grown), (longer, grown)):
-        done = intersect("train", "--config", str(config), "--dataset", str(data), "--out", str(out), "--no-progress")
+        done = intersect_here("train", "--config", str(config), "--dataset", str(data), "--out", str(out),
+                              "--no-progress")
         assert done.returncode == 0, done.stderr
     assert_same_run(whole, grown)
     _, _, info = load_model(grown)
     assert info["iterations_done"] == 4 and info["config"]["train"]["iterations"] == 4
-    fewer = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(grown), "--no-progress")
+    fewer = intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(grown),
+                           "--no-progress")
     assert fewer.returncode == 2 and "holds 4 training iterations, more than the 3 asked for" in fewer.stderr
     assert len(fewer.stderr.strip().splitlines()) == 1
 
@@ -135,19 +139,21 @@ def test_a_run_from_before_a_setting_existed_resumes_when_the_setting_is_at_its_
     short = tmp_path / "short.yaml"
     short.write_text(TRAIN.replace("iterations: 3", "iterations: 2"))
     out = tmp_path / "run"
-    assert intersect("train", "--config", str(short), "--dataset", str(data), "--out", str(out),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(short), "--dataset", str(data), "--out", str(out),
+                          "--no-progress").returncode == 0
     info_file = out / "checkpoint" / "model.json"
     info = json.loads(info_file.read_text())
     del info["config"]["train"]["change_weight"], info["config"]["model"]["action_horizon"]
     info_file.write_text(json.dumps(info))
-    done = intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out), "--no-progress")
+    done = intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
+                          "--no-progress")
     assert done.returncode == 0, done.stderr
     assert json.loads(info_file.read_text())["iterations_done"] == 3
     weighted = tmp_path / "weighted.yaml"
     weighted.write_text(TRAIN.replace("iterations: 3", "iterations: 4").replace("torch_threads: 1",
                                                                                 "torch_threads: 1\n  change_weight: 2"))
-    done = intersect("train", "--config", str(weighted), "--dataset", str(data), "--out", str(out), "--no-progress")
+    done = intersect_here("train", "--config", str(weighted), "--dataset", str(data), "--out", str(out),
+                          "--no-progress")
     assert done.returncode == 2 and "differs in: train" in done.stderr
 
 
@@ -158,7 +164,8 @@ def test_a_model_with_action_chunks_trains_and_its_windows_reach_the_steps_ahead
     chunked = tmp_path / "chunked.yaml"
     chunked.write_text(TRAIN.replace("n_embd: 16", "n_embd: 16\n  action_horizon: 5"))
     out = tmp_path / "run"
-    done = intersect("train", "--config", str(chunked), "--dataset", str(data), "--out", str(out), "--no-progress")
+    done = intersect_here("train", "--config", str(chunked), "--dataset", str(data), "--out", str(out),
+                          "--no-progress")
     assert done.returncode == 0, done.stderr
     model, _, info = load_model(out)
     assert info["model"]["action_horizon"] == 5 and model.predict_action.out_features == 5 * 5
@@ -221,8 +228,8 @@ def test_a_model_saved_before_the_human_flags_loads_with_them_at_zero(setup, tmp
 
     cfg, data = setup
     out = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(cfg), "--dataset", str(data), "--out", str(out),
+                          "--no-progress").returncode == 0
     weights = out / "checkpoint" / "model.safetensors"
     saved = load_file(weights)
     assert torch.count_nonzero(saved["human.weight"]) == 0  # trained without human drivers: untouched

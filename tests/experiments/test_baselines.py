@@ -11,9 +11,9 @@ pytestmark = [pytest.mark.sumo, pytest.mark.slow]
 
 @pytest.mark.parametrize("network", ["four_way", "three_way"])
 @pytest.mark.parametrize("controller", ["sumo-priority", "sumo-right-before-left", "sumo-allway-stop", "sumo-tls"])
-def test_sumo_native_baseline_is_collision_free_and_never_stuck(network, controller):
+def test_sumo_native_baseline_is_collision_free_and_never_stuck(network, controller, sumo_pool):
     job = SimulateJob(controller=controller, scenarios=100, env=EnvConfig(network=network))
-    episodes, _ = simulate(job, workers=2, progress=False)
+    episodes, _ = simulate(job, progress=False, pool=sumo_pool)
     assert len(episodes) == 100
     assert episodes["collision"].sum() == 0
     assert not episodes["stuck"].any() and (episodes["vehicles_left"] == 5).all()

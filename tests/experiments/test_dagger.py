@@ -12,7 +12,7 @@ from experiments.config import load_experiment
 from experiments.dagger import DaggerConfig
 from experiments.generate import generate
 from sumo_bridge.errors import ConfigError
-from tests.cli import intersect
+from tests.cli import intersect, intersect_here
 from tests.dt.test_rollout import CONFIG as TINY
 
 CONFIG = TINY + """dagger:
@@ -77,8 +77,8 @@ def test_labels_are_the_experts_commands_in_the_states_the_model_met(tmp_path):
     cfg.write_text(CONFIG)
     generate(load_experiment(cfg), tmp_path / "data", episodes=12, workers=1, progress=False)
     run = tmp_path / "run"
-    assert intersect("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1").returncode == 0
+    assert intersect_here("train", "--config", str(cfg), "--dataset", str(tmp_path / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "1").returncode == 0
     tiled = TiledEnvs(EnvConfig(), 2)
     policy = LabelledRollouts(str(run), "aim-replan", AimConfig())
     scenarios = [make_scenario("four_way", ScenarioConfig(), "rollout", 0, i) for i in range(2)]
@@ -137,11 +137,11 @@ def test_dagger_rounds_through_the_cli_and_an_interrupted_run_ends_the_same(tmp_
     assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
     changed = tmp_path / "changed.yaml"
     changed.write_text(CONFIG.replace("steps: 6", "steps: 7"))
-    done = intersect("train", "--config", str(changed), "--dataset", str(tmp_path / "data"), "--out", str(part),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(changed), "--dataset", str(tmp_path / "data"), "--out",
+                          str(part), "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "other dagger" in done.stderr and done.stderr.count("\n") == 1
     longer = tmp_path / "longer.yaml"
     longer.write_text(CONFIG.replace("iterations: 1", "iterations: 2"))
-    done = intersect("train", "--config", str(longer), "--dataset", str(tmp_path / "data"), "--out", str(part),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(longer), "--dataset", str(tmp_path / "data"), "--out",
+                          str(part), "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "fine-tuned by DAgger" in done.stderr and done.stderr.count("\n") == 1

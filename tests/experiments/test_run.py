@@ -17,12 +17,13 @@ from experiments import cli
 from experiments.config import load_experiment
 from experiments.tables import TABLES
 from sumo_bridge.sumo_home import binary, sumo_home
-from tests.cli import intersect
+from tests.cli import intersect, intersect_here
 
 pytestmark = pytest.mark.sumo
 
 EXPERIMENTS = sorted(Path("experiments").glob("*.yaml"))
-TINY = {"dataset": {"episodes": 36, "shard_episodes": 12}, "model": {"n_layer": 1},
+TINY = {"env": {"max_episode_s": 60.0}, "dataset": {"episodes": 36, "shard_episodes": 12},
+        "model": {"n_layer": 1},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
         "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0,
@@ -31,8 +32,9 @@ TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios":
 
 
 def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
-    """The experiment file with its budgets (dataset size, model depth, training steps, scenarios) cut
-    down; the model keeps its width, context and heads."""
+    """The experiment file with its budgets (dataset size, model depth, training steps, scenarios, the
+    episode limit that a barely trained model's stuck episodes run to) cut down; the model keeps its
+    width, context and heads."""
     data = yaml.safe_load(source.read_text()) or {}
     for section, values in [*TINY.items(), *extra.items()]:
         data.setdefault(section, {}).update(values)
@@ -45,7 +47,12 @@ def tiny_copy(source: Path, folder: Path, **extra: dict) -> Path:
 
 
 def run(config: Path, out: Path, plugins: Path | None = None) -> subprocess.CompletedProcess:
-    done = intersect("run", str(config), "--out", str(out), "--workers", "1", "--quiet", pythonpath=plugins)
+    """`intersect run` in this process (a fresh one would import torch and matplotlib again for each
+    call), with `plugins` first on the import path for the call."""
+    with pytest.MonkeyPatch.context() as patch:
+        if plugins is not None:
+            patch.syspath_prepend(str(plugins))
+        done = intersect_here("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
     assert done.returncode == 0, done.stderr
     return done
 

@@ -15,7 +15,7 @@ from experiments.generate import generate
 from experiments.selection import SelectionConfig, best_iteration, default_target_return, pooled, scale_of
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
-from tests.cli import intersect
+from tests.cli import intersect_here
 from tests.dt.test_rollout import CONFIG as TINY
 
 CONFIG = TINY.replace("iterations: 1", "iterations: 3").replace("steps_per_iteration: 30", "steps_per_iteration: 10") + """selection:
@@ -65,8 +65,8 @@ def selected(tmp_path_factory):
     cfg.write_text(CONFIG)
     generate(load_experiment(cfg), folder / "data", episodes=12, workers=1, progress=False)
     run = folder / "run"
-    done = intersect("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "2")
+    done = intersect_here("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
+                          "--no-progress", "--workers", "2")
     assert done.returncode == 0, done.stderr
     return folder, cfg, run, done.stdout
 
@@ -85,9 +85,9 @@ def test_every_iteration_is_driven_and_the_best_becomes_the_runs_model(selected,
     assert all(torch.equal(last[k], load_file(run / "iterations" / "03" / "model.safetensors")[k]) for k in last)
     # a row is what `intersect simulate` measures for that iteration's model on the validation stream
     row = record["rows"][1]
-    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"), "--stream",
-                     "validation", "--scenarios", "4", "--batch", "2", "--workers", "1", "--no-progress",
-                     "--out", str(tmp_path / "eval"))
+    done = intersect_here("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"),
+                          "--stream", "validation", "--scenarios", "4", "--batch", "2", "--workers", "1",
+                          "--no-progress", "--out", str(tmp_path / "eval"))
     assert done.returncode == 0, done.stderr
     episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
     assert episodes["collision"].mean() == pytest.approx(row["collision_rate"])
@@ -99,14 +99,14 @@ def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(
     folder, cfg, original, _ = selected
     run = tmp_path / "run"  # a copy: the other tests see the module's run as it was made
     shutil.copytree(original, run)
-    again = intersect("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out", str(run),
-                      "--no-progress", "--workers", "1")
+    again = intersect_here("train", "--config", str(cfg), "--dataset", str(folder / "data"), "--out",
+                           str(run), "--no-progress", "--workers", "1")
     assert again.returncode == 0, again.stderr
     assert "selection: iteration" not in again.stdout
     longer = folder / "longer.yaml"
     longer.write_text(CONFIG.replace("iterations: 3", "iterations: 4"))
-    done = intersect("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "1")
     assert done.returncode == 0, done.stderr
     assert "iteration 4/4" in done.stdout and "iteration 1/4" not in done.stdout
     record = json.loads((run / "selection.json").read_text())
@@ -115,14 +115,14 @@ def test_a_rerun_measures_nothing_again_and_a_longer_run_only_the_new_iteration(
     # selection turned off: the run's model is its last weights again; on again: nothing re-measured
     off = folder / "off.yaml"
     off.write_text(longer.read_text().replace("selection:\n  scenarios: 4", "selection:\n  scenarios: 0"))
-    done = intersect("train", "--config", str(off), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(off), "--dataset", str(folder / "data"), "--out", str(run),
+                          "--no-progress", "--workers", "1")
     assert done.returncode == 0, done.stderr
     model, _, _ = load_model(run)
     last = load_file(run / "checkpoint" / "model.safetensors")
     assert not (run / "selected").exists() and all(torch.equal(last[k], v) for k, v in model.state_dict().items())
-    done = intersect("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(longer), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "1")
     assert done.returncode == 0 and "selection: iteration" not in done.stdout and (run / "selected").is_dir()
 
 
@@ -130,8 +130,8 @@ def test_selection_with_dagger_is_one_line(selected, tmp_path):
     folder, _, _, _ = selected
     both = tmp_path / "both.yaml"
     both.write_text(CONFIG + "dagger:\n  rounds: 1\n")
-    done = intersect("train", "--config", str(both), "--dataset", str(folder / "data"), "--out",
-                     str(tmp_path / "run"), "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(both), "--dataset", str(folder / "data"), "--out",
+                          str(tmp_path / "run"), "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "selection and dagger cannot be combined" in done.stderr
     assert done.stderr.count("\n") == 1
 
@@ -142,12 +142,12 @@ def test_a_run_that_kept_no_iterations_is_refused_by_selection(selected, tmp_pat
     plain.write_text(TINY.replace("iterations: 1", "iterations: 2").replace("steps_per_iteration: 30",
                                                                            "steps_per_iteration: 5"))
     run = tmp_path / "run"
-    assert intersect("train", "--config", str(plain), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress").returncode == 0
+    assert intersect_here("train", "--config", str(plain), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress").returncode == 0
     with_selection = tmp_path / "with.yaml"
     with_selection.write_text(plain.read_text() + "selection:\n  scenarios: 2\n  batch: 2\n")
-    done = intersect("train", "--config", str(with_selection), "--dataset", str(folder / "data"), "--out",
-                     str(run), "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(with_selection), "--dataset", str(folder / "data"),
+                          "--out", str(run), "--no-progress", "--workers", "1")
     assert done.returncode == 2 and "no model kept for iteration 1" in done.stderr
     assert done.stderr.count("\n") == 1
 
@@ -161,8 +161,8 @@ def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_mod
     final = tmp_path / "final.yaml"
     assert sorted(first) == [1, 2, 3]  # the module's run as it was made
     final.write_text(CONFIG + "  finalists: 2\n  finalist_scenarios: 3\n")
-    done = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "2")
+    done = intersect_here("train", "--config", str(final), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "2")
     assert done.returncode == 0, done.stderr
     assert "selection: iteration" not in done.stdout  # the first round is kept
     assert done.stdout.count("selection: finalist iteration") == 2
@@ -174,9 +174,9 @@ def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_mod
     assert record["selected"] == best_iteration([pooled(rows[r["iteration"]], 4) for r in finalists])["iteration"]
     # a finalist's second round is what `intersect simulate` measures on validation seed 1
     it = finalists[1]["iteration"]
-    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / f"{it:02d}"), "--stream",
-                     "validation", "--seed", "1", "--scenarios", "3", "--batch", "2", "--workers", "1",
-                     "--no-progress", "--out", str(tmp_path / "eval"))
+    done = intersect_here("simulate", "--controller", "dt", "--model", str(run / "iterations" / f"{it:02d}"),
+                          "--stream", "validation", "--seed", "1", "--scenarios", "3", "--batch", "2",
+                          "--workers", "1", "--no-progress", "--out", str(tmp_path / "eval"))
     assert done.returncode == 0, done.stderr
     episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
     assert episodes["collision"].mean() == pytest.approx(rows[it]["final"]["collision_rate"])
@@ -184,8 +184,8 @@ def test_finalists_drive_more_scenarios_and_the_best_over_both_rounds_is_the_mod
     kept = load_file(run / "iterations" / f"{record['selected']:02d}" / "model.safetensors")
     model, _, _ = load_model(run)
     assert all(torch.equal(kept[k], v) for k, v in model.state_dict().items())
-    again = intersect("train", "--config", str(final), "--dataset", str(folder / "data"), "--out", str(run),
-                      "--no-progress", "--workers", "1")
+    again = intersect_here("train", "--config", str(final), "--dataset", str(folder / "data"), "--out",
+                           str(run), "--no-progress", "--workers", "1")
     assert again.returncode == 0 and "selection:" in again.stdout and "finalist iteration" not in again.stdout
 
 
@@ -199,8 +199,8 @@ def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_mod
     base = CONFIG.replace("iterations: 3", f"iterations: {n}")
     half = tmp_path / "half.yaml"
     half.write_text(base + "  target_return_scales: [0.5]\n")
-    done = intersect("train", "--config", str(half), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "2")
+    done = intersect_here("train", "--config", str(half), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "2")
     assert done.returncode == 0, done.stderr
     assert done.stdout.count("at 0.5 x the default return-to-go: collision rate") == n
     record = json.loads((run / "selection.json").read_text())
@@ -209,9 +209,10 @@ def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_mod
     assert norm.target_return == pytest.approx(0.5 * default)
     # a row at 0.5 is what `intersect simulate` measures with that initial return-to-go
     row = next(r for r in record["rows"] if r["iteration"] == 2 and scale_of(r) == 0.5)
-    done = intersect("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"), "--stream",
-                     "validation", "--scenarios", "4", "--batch", "2", "--workers", "1", "--no-progress",
-                     "--target-return", str(0.5 * default), "--out", str(tmp_path / "eval"))
+    done = intersect_here("simulate", "--controller", "dt", "--model", str(run / "iterations" / "02"),
+                          "--stream", "validation", "--scenarios", "4", "--batch", "2", "--workers", "1",
+                          "--no-progress", "--target-return", str(0.5 * default), "--out",
+                          str(tmp_path / "eval"))
     assert done.returncode == 0, done.stderr
     episodes = pd.read_csv(tmp_path / "eval" / "episodes.csv")
     assert episodes["collision"].mean() == pytest.approx(row["collision_rate"])
@@ -219,8 +220,8 @@ def test_return_to_go_scales_are_candidates_and_the_chosen_one_goes_with_the_mod
     # both scales: every pair was measured already, and the choice is the best of all of them
     both = tmp_path / "both.yaml"
     both.write_text(base + "  target_return_scales: [0.5, 1.0]\n")
-    done = intersect("train", "--config", str(both), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(both), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "1")
     assert done.returncode == 0 and "selection: iteration" not in done.stdout, done.stderr
     record = json.loads((run / "selection.json").read_text())
     pairs = sorted((r["iteration"], scale_of(r)) for r in record["rows"])
@@ -244,8 +245,8 @@ def test_iterations_before_first_iteration_are_not_candidates(selected, tmp_path
     for first in (3, 2):
         late = tmp_path / f"from-{first}.yaml"
         late.write_text(CONFIG + f"  first_iteration: {first}\n")
-        done = intersect("train", "--config", str(late), "--dataset", str(folder / "data"), "--out", str(run),
-                         "--no-progress", "--workers", "1")
+        done = intersect_here("train", "--config", str(late), "--dataset", str(folder / "data"), "--out",
+                              str(run), "--no-progress", "--workers", "1")
         assert done.returncode == 0 and "selection: iteration" not in done.stdout, done.stderr
         record = json.loads((run / "selection.json").read_text())
         assert record["selected"] == best_iteration([r for r in rows if r["iteration"] >= first])["iteration"]
@@ -258,6 +259,6 @@ def test_iterations_before_first_iteration_are_not_candidates(selected, tmp_path
     beyond.write_text(CONFIG + "  first_iteration: 4\n")
     with pytest.raises(ConfigError, match=r"selection.first_iteration \(4\) exceeds train.iterations \(3\)"):
         load_experiment(beyond)
-    done = intersect("train", "--config", str(beyond), "--dataset", str(folder / "data"), "--out", str(run),
-                     "--no-progress", "--workers", "1")
+    done = intersect_here("train", "--config", str(beyond), "--dataset", str(folder / "data"), "--out",
+                          str(run), "--no-progress", "--workers", "1")
     assert done.returncode != 0 and "selection.first_iteration (4) exceeds" in done.stderr
