@@ -26,8 +26,8 @@ checksum is checked again when the dataset is opened.
 The arrays of `HALF_ARRAYS` are stored in float16 from format 5 (float32 before), which halves a
 dataset. On the suite's networks that rounds a position by at most 6 cm and an acceleration by 0.0004
 m/s^2, and a model trained on them has the float32 losses (docs/findings.md); an array that float16
-would round by more than `HALF_TOLERANCE` is stored in float32. Readers return float32 whatever a
-shard stores, so every format reads the same way.
+would round by more than `HALF_TOLERANCE` is stored in float32. `Dataset.episode` and `windows`
+return float32 whatever a shard stores, so every format reads the same way.
 """
 from __future__ import annotations
 
@@ -45,8 +45,8 @@ from sumo_bridge.types import stacked_states
 
 FORMAT_VERSION = 5
 READABLE_VERSIONS = (2, 3, 4, 5)
-"""Format 2 lacks the final observations, 3 the human flags (read as none human), 4 stores every
-float array in float32; everything else reads them as before."""
+"""Format 2 lacks the final observations, 3 the human flags (read as none human), 2-4 store every float
+array in float32; everything else reads them as before."""
 ARRAYS = ("states", "status", "route_pos", "actions", "rewards", "timesteps", "episodes", "final_states", "final_status",
           "humans")
 STEP_ARRAYS = ARRAYS[:6]
