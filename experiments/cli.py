@@ -131,10 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def pool_for(args: argparse.Namespace, configured: str = "local"):
-    """The command's worker pool: `--backend` (default: the experiment file's `backend:`) with `--workers`."""
+def pool_for(args: argparse.Namespace, configured: str = "local", needed: bool = True):
+    """The command's worker pool: `--backend` (default: the experiment file's `backend:`) with
+    `--workers`; none where the command has no work for workers (`needed` False), though a bad
+    `--workers` is refused all the same."""
     backend = args.backend or configured
-    return worker_pool(workers_for(args.workers, backend), backend)
+    workers = workers_for(args.workers, backend)
+    return worker_pool(workers, backend) if needed else nullcontext()
 
 
 def workers_for(requested: int | None, backend: str = "local") -> int | None:
@@ -231,11 +234,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     cfg = load_experiment(args.config)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
     start = time.perf_counter()
-    backend = args.backend or cfg.backend
-    workers = workers_for(args.workers, backend)  # a bad --workers is refused even where no worker is needed
-    rollouts = not args.bc and (cfg.selection.scenarios or cfg.dagger.rounds)  # what SUMO workers are for here
+    rollouts = not args.bc and bool(cfg.selection.scenarios or cfg.dagger.rounds)  # what workers are for here
     with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out, \
-            (worker_pool(workers, backend) if rollouts else nullcontext()) as pool:
+            pool_for(args, cfg.backend, needed=rollouts) as pool:
         if args.bc:  # as `intersect run` trains it: no selection, no DAgger
             info = train(cfg.bc, cfg.train, data, out, {"bc": asdict(cfg.bc), "train": asdict(cfg.train)},
                          progress=not args.no_progress)
