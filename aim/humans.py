@@ -35,7 +35,7 @@ def earliest_steps(s_m: float, v_mps: float, start_step: int, xs_m: np.ndarray, 
         return np.zeros(0, dtype=np.int64)
     track = np.concatenate(([s_m], go_positions(s_m, v_mps, accel_mps2, dt_s, v_max_mps, 0.0, float(xs_m.max()),
                                                 compound=True)))
-    return start_step + np.searchsorted(track, xs_m, side="left").astype(np.int64)
+    return start_step + track.searchsorted(xs_m, side="left").astype(np.int64)
 
 
 def behind_leader(own_steps: np.ndarray, xs_m: np.ndarray, box_entry_m: float, length_m: float,
@@ -143,7 +143,7 @@ class Humans:
     def before_block(self, i: int, automated: Earliest, tiles: np.ndarray, last: np.ndarray) -> np.ndarray:
         """For rows of per-tile last steps (R, T) on `tiles`: whether commanded vehicle i is out of every
         tile before any human not behind it may hold it."""
-        return np.all(last < self.block(i, automated)[tiles], axis=-1)
+        return (last < self.block(i, automated)[tiles]).all(axis=-1)
 
     def clear_of(self, i: int, cells: tuple[np.ndarray, np.ndarray], owner: np.ndarray, automated: Earliest,
                  following: Earliest, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float) -> bool:
@@ -153,7 +153,7 @@ class Humans:
         now on (`following`: the bounds with i's new reservation), can get into no tile of the table
         `owner` before the vehicles holding it (other than those they follow) have left."""
         steps, tiles = cells
-        if np.any(steps >= self.block(i, automated)[tiles]):
+        if (steps >= self.block(i, automated)[tiles]).any():
             return False
         for h in self.behind(i):
             if held_after(owner, self.first(h, following, cache=False), set(self.ahead(h))):
@@ -195,7 +195,7 @@ def commanded_earliest(step: int, track: Callable[[int], tuple[int, np.ndarray] 
     def at(j: int, ys: np.ndarray) -> np.ndarray:
         held = track(j)
         if held is not None:
-            return held[0] + np.searchsorted(held[1], ys, side="left")
+            return held[0] + held[1].searchsorted(ys, side="left")
         return np.where(ys > line_m(j) + 1e-6, NEVER, step)
     return at
 
@@ -222,12 +222,12 @@ def spaced_from_human(hi_m: np.ndarray, lo_m: np.ndarray, fast_m: np.ndarray, sl
     live = ~np.isnan(hi)
     if ahead_on_arm:
         on = live if mine.route_id == theirs.route_id else live & (slow - length_m < theirs.box_entry_m)
-        if np.any(hi[on] > slow[on] - spacing_m + 1e-9):
+        if (hi[on] > slow[on] - spacing_m + 1e-9).any():
             return False
     if mine.destination == theirs.destination and mine.origin != theirs.origin:
         x_hi, x_lo = hi - mine.box_exit_m, lo - mine.box_exit_m
         x_fast, x_slow = fast - theirs.box_exit_m, slow - theirs.box_exit_m
         near = live & ((x_hi >= -length_m) | (x_fast >= -length_m))
-        return bool(np.all(x_hi[near] <= x_slow[near] - spacing_m + 1e-9)
-                    or np.all(x_fast[near] <= x_lo[near] - spacing_m + 1e-9))
+        return bool((x_hi[near] <= x_slow[near] - spacing_m + 1e-9).all()
+                    or (x_fast[near] <= x_lo[near] - spacing_m + 1e-9).all())
     return True

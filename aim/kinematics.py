@@ -38,7 +38,7 @@ def go_spread_m(speeds_mps: np.ndarray, dt: float, u: float) -> np.ndarray:
     `speeds_mps` under noise uniform in [-u, u] on every step: sqrt(u^2/3 sum_j v_j^2 (k - j + 1)^2) dt."""
     j = np.arange(1, len(speeds_mps) + 1, dtype=float)
     w = np.asarray(speeds_mps, dtype=float) ** 2
-    s0, s1, s2 = np.cumsum(w), np.cumsum(j * w), np.cumsum(j * j * w)
+    s0, s1, s2 = w.cumsum(), np.cumsum(j * w), np.cumsum(j * j * w)
     k1 = j + 1.0
     return dt * u / math.sqrt(3.0) * np.sqrt(np.maximum(k1 * k1 * s0 - 2 * k1 * s1 + s2, 0.0))
 
@@ -68,8 +68,8 @@ def go_positions(s: float, v: float, a: float, dt: float, v_max: float, u: float
     n = int(max(end_m - s, 0.0) / (slowest * dt)) + 2
     n = min(n, int(max(v_max - v, 0.0) / (a * dt)) + 4 + int(max(end_m - s, 0.0) / (v_max * (1.0 - abs(u)) * dt)))
     w = go_speeds(v, a, dt, v_max, u, n) if compound else np.minimum(go_speeds(v, a, dt, v_max, 0.0, n) * (1.0 + u), v_max)
-    p = s + dt * np.cumsum(w)
-    last = int(np.searchsorted(p, end_m, side="left"))
+    p = s + dt * w.cumsum()
+    last = int(p.searchsorted(end_m, side="left"))
     return p[:last + 1]
 
 
@@ -84,13 +84,13 @@ def slow_edge(s: float, v: float, a: float, dt: float, v_max: float, u: float, c
     k = np.arange(1, n + 1)
     w = np.minimum(v + k * a * dt, v_max)
     p = s + dt * np.cumsum(w * (1.0 - u))
-    c = min(int(np.searchsorted(p, clear_m, side="left")), n - 1)
+    c = min(int(p.searchsorted(clear_m, side="left")), n - 1)
     held = w[c]
     rest = int(max(end_m - p[c], 0.0) / (held * (1.0 - u) * dt)) + 2
     tail = p[c] + dt * held * (1.0 - u) * np.arange(1, rest + 1)
     pos = np.concatenate(([s], p[:c + 1], np.full(pause_steps, p[c]), tail))
     speed = np.concatenate(([v], w[:c + 1], np.full(pause_steps + rest, held)))
-    last = int(np.searchsorted(pos, end_m, side="left"))
+    last = int(pos.searchsorted(end_m, side="left"))
     return pos[:last + 1], speed[:last + 1]
 
 

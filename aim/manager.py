@@ -122,8 +122,8 @@ def play_forward(pos_m: float, speed_mps: float, hold_until_m: float, route_leng
     n = hold_steps + int((ramp / max(speed_mps, accel_mps2 * dt_s) + 2 * v_max_mps / accel_mps2) / dt_s) + 2
     k = np.arange(1, n + 1)
     v = np.where(k <= hold_steps, speed_mps, np.minimum(speed_mps + (k - hold_steps) * accel_mps2 * dt_s, v_max_mps))
-    s = pos_m + np.cumsum(v) * dt_s
-    last = int(np.searchsorted(s, route_length_m, side="right")) + 1  # the step that leaves the route
+    s = pos_m + v.cumsum() * dt_s
+    last = int(s.searchsorted(route_length_m, side="right")) + 1  # the step that leaves the route
     return np.concatenate(([speed_mps], v[:last])), np.concatenate(([pos_m], s[:last]))
 
 
@@ -148,7 +148,7 @@ def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_fro
     v = np.where(k <= ramp_at[:, None], speed_mps + sign[:, None] * np.minimum(k * step, change[:, None]),
                  np.minimum(hold_mps[:, None] + (k - ramp_at[:, None]) * step, v_max_mps))
     v = np.concatenate([np.full((len(hold_mps), 1), speed_mps), v], axis=1)
-    s = pos_m + np.concatenate([np.zeros((len(hold_mps), 1)), np.cumsum(v[:, 1:], axis=1) * dt_s], axis=1)
+    s = pos_m + np.concatenate([np.zeros((len(hold_mps), 1)), v[:, 1:].cumsum(axis=1) * dt_s], axis=1)
     return v, s
 
 
@@ -197,8 +197,8 @@ def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m
     k = np.arange(1, int((math.sqrt(2 * max(route_length_m - pos_m, 0.0) / accel_mps2) + v_max_mps / accel_mps2)
                           / dt_s) + 3)
     v = np.concatenate(([speed_mps], np.full(cruise, speed_mps), brake, np.minimum(k * step, v_max_mps)))
-    s = pos_m + np.concatenate(([0.0], np.cumsum(v[1:]) * dt_s))
-    last = int(np.searchsorted(s, route_length_m, side="right")) + 1
+    s = pos_m + np.concatenate(([0.0], v[1:].cumsum() * dt_s))
+    last = int(s.searchsorted(route_length_m, side="right")) + 1
     return v[:last], s[:last], cruise + brake.size
 
 
@@ -219,7 +219,7 @@ class ReservationTable:
 
     def is_free(self, steps: np.ndarray, tiles: np.ndarray) -> bool:
         self.ensure(int(steps.max(initial=0)))
-        return bool(np.all(self.owner[steps, tiles] < 0))
+        return bool((self.owner[steps, tiles] < 0).all())
 
     def free_windows(self, tiles: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
         """For rows of per-tile windows (R, T) of steps first .. last: whether no cell of the row is held,
@@ -229,12 +229,12 @@ class ReservationTable:
         held = np.concatenate((np.zeros((1, len(tiles)), dtype=np.int64),
                                np.cumsum(self.owner[base:top + 1, tiles] >= 0, axis=0)))
         cols = np.arange(len(tiles))
-        return np.all(held[last - base + 1, cols] == held[first - base, cols], axis=1)
+        return (held[last - base + 1, cols] == held[first - base, cols]).all(axis=1)
 
     def free_shifts(self, steps: np.ndarray, tiles: np.ndarray, shifts: np.ndarray) -> np.ndarray:
         """Which of `shifts` leave every cell (step + shift, tile) free."""
         self.ensure(int(steps.max(initial=0) + shifts.max(initial=0)))
-        return np.all(self.owner[steps[None, :] + shifts[:, None], tiles[None, :]] < 0, axis=1)
+        return (self.owner[steps[None, :] + shifts[:, None], tiles[None, :]] < 0).all(axis=1)
 
     def reserve(self, steps: np.ndarray, tiles: np.ndarray, vehicle: int) -> None:
         self.ensure(int(steps.max(initial=0)))
@@ -259,8 +259,8 @@ def tile_cells(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tu
     """The (step, tile) cells a plan holds (`cell_windows`), one per step and tile."""
     tiles, first, last = cell_windows(plan, cover, buffer_steps)
     counts = last - first + 1
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    return np.repeat(first, counts) + offsets, np.repeat(tiles, counts)
+    offsets = np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts)
+    return first.repeat(counts) + offsets, tiles.repeat(counts)
 
 
 def keeps_distance(mine: Plan, theirs: Plan, my_offset_m: float, their_offset_m: float, near_m: float,
@@ -273,7 +273,7 @@ def keeps_distance(mine: Plan, theirs: Plan, my_offset_m: float, their_offset_m:
     a = mine.pos_m[lo - mine.start_step:hi - mine.start_step + 1] - my_offset_m
     b = theirs.pos_m[lo - theirs.start_step:hi - theirs.start_step + 1] - their_offset_m
     both = (a >= near_m) & (b >= near_m)
-    return bool(np.all(np.abs(a[both] - b[both]) >= spacing_m))
+    return bool((np.abs(a[both] - b[both]) >= spacing_m).all())
 
 
 class AimController:
@@ -407,7 +407,7 @@ class AimController:
         for pos, speed, delay in behind:
             t = np.arange(len(plan.pos_m) - delay) * ctx.dt_s
             reach = pos + np.where(t < speed / b, speed * t - b * t * t / 2, speed * speed / (2 * b))
-            if np.any(plan.pos_m[delay:] - spacing < reach - 1e-9):
+            if (plan.pos_m[delay:] - spacing < reach - 1e-9).any():
                 return False
         return True
 
@@ -447,7 +447,7 @@ class AimController:
             v, s = slow_profiles(pos, speed, hold[rows], ramp_from[rows], route.length_m, ctx.dt_s, ctx.v_max_mps,
                                  ctx.accel_limit_mps2)
             plans = [Plan(step, v[row, :last], s[row, :last]) for row in range(len(v))
-                     for last in [int(np.searchsorted(s[row], route.length_m, side="right")) + 1]]
+                     for last in [int(s[row].searchsorted(route.length_m, side="right")) + 1]]
             for row in np.flatnonzero(self._free_plans(i, plans)):
                 granted = self._granted(i, plans[row])
                 if granted is not None:

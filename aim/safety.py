@@ -232,6 +232,9 @@ class Supervisor:
     def reset(self, ctx: EpisodeContext) -> None:
         self.ctx = ctx
         c = self.cfg
+        self._dt, self._vmax = ctx.dt_s, ctx.v_max_mps
+        self._b, self._u = ctx.accel_limit_mps2, ctx.speed_noise
+        """The episode's step, speed limit, braking limit and noise bound, for the per-step checks."""
         grid, coverage = network_coverage(ctx.scenario.network, list(ctx.network_routes), c.tile_m,
                                           ctx.vehicle_length_m, ctx.vehicle_width_m, c.static_buffer_m, c.sample_m)
         self.cover = [coverage[(r.origin, r.destination)] for r in ctx.routes]
@@ -263,10 +266,11 @@ class Supervisor:
         pieces = range(int(vmax / bd) + 1) if noisy else ()
         self.piece_starts_m = [m * bd * ctx.dt_s + self._stop_far(m * bd) for m in pieces]
         """Under noise, `_max_speed_within`'s distance at the first speed of each number of braking steps."""
-        self._dt, self._vmax = ctx.dt_s, vmax
         self.box_entry = [r.box_entry_m for r in ctx.routes]
         self.route_len = [r.length_m for r in ctx.routes]
         self.origins = [r.origin for r in ctx.routes]
+        self.lines = [r.box_entry_m - c.stop_margin_m for r in ctx.routes]
+        self.entry_speeds = [v.entry_speed_mps for v in ctx.scenario.vehicles]
         """Per vehicle, for the per-step checks in plain floats."""
         self.humans = Humans(ctx, self.cover, self.buffer_steps, grid.n_tiles, c.human_accel_mps2, c.human_decel_mps2)
         """The human drivers: never corrected, kept out of the way of (`_clear_of_humans`)."""
@@ -296,12 +300,16 @@ class Supervisor:
             self._assert_queues()
         props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
         speed, tubes, n_props = obs.speed, self.tubes, len(props)
+        decided = self._decided
         for i in order:
             a_p = props[i] if i < n_props else 0.0
-            a_p = _carried_out(speed[i], 0.0 if a_p != a_p else min(max(a_p, -lim), lim), dt, vmax)
+            v = speed[i]
+            a_p = 0.0 if a_p != a_p else (lim if a_p > lim else (-lim if a_p < -lim else a_p))
+            a_p = _carried_out(v, a_p, dt, vmax)
             a = self._committed_accel(i, a_p) if tubes[i] is not None else self._free_accel(i, a_p, leaders)
-            a = _carried_out(speed[i], a, dt, vmax)
-            out[i] = self._decided[i] = a
+            if a != a_p:
+                a = _carried_out(v, a, dt, vmax)
+            out[i] = decided[i] = a
             if abs(a - a_p) > 1e-9:
                 stats.changed += 1
                 stats.change_sum_mps2 += abs(a - a_p)
@@ -325,9 +333,9 @@ class Supervisor:
 
     # ---- a free vehicle ----------------------------------------------------------------------------
     def _free_accel(self, i: int, a_p: float, leaders: dict[int, int]) -> float:
-        lim = self.ctx.accel_limit_mps2
+        lim = self._b
         leader = leaders.get(i)
-        stop_max = self._stop_bound(i, self._line(i))
+        stop_max = self._stop_bound(i, self.lines[i])
         lead_ok = leader is None or self._behind_one(i, leader, a_p)
         room, queued = self._room_behind(i)
         front_free = leader is None or self.tubes[leader] is not None or self._gone_in(leader)
@@ -399,21 +407,21 @@ class Supervisor:
         self._flagged.add(i)
 
     def _line(self, i: int) -> float:
-        return self.ctx.routes[i].box_entry_m - self.cfg.stop_margin_m
+        return self.lines[i]
 
     def _one_step(self, i: int, a: float, u: float) -> tuple[float, float]:
-        ctx, obs = self.ctx, self._obs
-        v1 = next_speed(obs.speed[i], a, ctx.dt_s, ctx.v_max_mps, u)
-        return obs.route_pos[i] + v1 * ctx.dt_s, v1
+        obs, dt = self._obs, self._dt
+        v1 = next_speed(obs.speed[i], a, dt, self._vmax, u)
+        return obs.route_pos[i] + v1 * dt, v1
 
     def _stop_far(self, v: float, other_sigma_m: float = 0.0) -> float:
         """The longest braking distance from v: speeds at the top of the noise bound, plus
         `noise_sigmas` of the noise's spread; with `other_sigma_m`, of the spread of its difference from
         another vehicle's independent stop of that spread (the pair's spacing, `_pair_clear`)."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        u, b, dt = self._u, self._b, self._dt
         if u <= 0:
-            return stop_distance_m(v, b, dt, 1.0)
+            m = int(v / (b * dt) + 1e-9)  # `stop_distance_m` at scale 1, inline: it is asked very often
+            return dt * (m * v - b * dt * m * (m + 1) / 2) if m > 0 else 0.0
         sigma = brake_spread_m(v, b, dt, u)
         if other_sigma_m > 0:
             sigma = math.hypot(sigma, other_sigma_m)
@@ -421,35 +429,37 @@ class Supervisor:
 
     def _stop_near(self, v: float) -> float:
         """The shortest braking distance from v, the same way."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        b, dt = ctx.accel_limit_mps2, ctx.dt_s
+        u = self._u
+        if u <= 0:
+            return self._stop_far(v)
+        b, dt = self._b, self._dt
         return max(0.0, stop_distance_m(v, b, dt, 1.0 - u) - self.cfg.noise_sigmas * brake_spread_m(v, b, dt, u))
 
     def _stop_bound(self, i: int, stop_at_m: float, other_sigma_m: float = 0.0) -> float:
         """The largest acceleration after which i, braking, stops by `stop_at_m` (fastest noise, the
         spread as `_stop_far`'s); -inf if none does."""
-        ctx, u = self.ctx, self.ctx.speed_noise
+        u, vmax, dt = self._u, self._vmax, self._dt
         room = stop_at_m - self._obs.route_pos[i]
         far_room = self.far_room_m
         if other_sigma_m > 0:
-            far_room = ctx.v_max_mps * ctx.dt_s + self._stop_far(ctx.v_max_mps, other_sigma_m)
+            far_room = vmax * dt + self._stop_far(vmax, other_sigma_m)
         if room >= far_room:  # it can stop from v_max
             return math.inf
         v1 = self._max_speed_within(room, other_sigma_m)
         if v1 < 0:
             return -math.inf
-        if v1 >= ctx.v_max_mps:
+        if v1 >= vmax:
             return math.inf
-        return (v1 / (1.0 + u) - self._obs.speed[i]) / ctx.dt_s
+        return (v1 / (1.0 + u) - self._obs.speed[i]) / dt
 
     def _max_speed_within(self, room_m: float, other_sigma_m: float = 0.0) -> float:
         """The largest speed v1 with v1 dt + `_stop_far`(v1) <= room_m (-1 if the room is negative).
         Under noise the spread depends on the number m of braking steps alone, so the distance is linear
         in v1 for each m and jumps up where m grows: search m, then solve its piece."""
-        ctx = self.ctx
-        b, dt, u = ctx.accel_limit_mps2, ctx.dt_s, ctx.speed_noise
+        b, dt, u = self._b, self._dt, self._u
         if u <= 0:
             return _max_speed_stopping_within(room_m, b, dt, 1.0)
+        ctx = self.ctx
         if room_m < -1e-6:
             return -1.0
         fits = lambda v: v * dt + self._stop_far(v, other_sigma_m) <= room_m + 1e-9
@@ -493,16 +503,16 @@ class Supervisor:
 
     def _least_ends(self, j: int) -> tuple[float, float]:
         """Where j can be at the least next step, and where it can stop at the least (a free j)."""
-        ctx = self.ctx
-        tube = self.tubes[j]
-        if tube is not None and self._step + 1 - tube.start < len(tube.lo):
-            least = self._least_future(j)
-            return float(least[0]), float(least[-1])
-        s, v, u = self._obs.route_pos[j], self._obs.speed[j], ctx.speed_noise
+        tube, dt = self.tubes[j], self._dt
+        if tube is not None:
+            k, lo = self._step + 1 - tube.start, tube.lo_list
+            if k < len(lo):  # `_least_future`'s first and last
+                return lo[k], lo[-1]
+        s, v = self._obs.route_pos[j], self._obs.speed[j]
         if self.human[j]:
             b = self.cfg.human_decel_mps2
-            return s + max(v - b * ctx.dt_s, 0.0) * ctx.dt_s, s + stop_distance_m(v, b, ctx.dt_s, 1.0)
-        first = s + next_speed(v, -ctx.accel_limit_mps2, ctx.dt_s, ctx.v_max_mps, -u) * ctx.dt_s
+            return s + max(v - b * dt, 0.0) * dt, s + stop_distance_m(v, b, dt, 1.0)
+        first = s + next_speed(v, -self._b, dt, self._vmax, -self._u) * dt
         return first, s + self._stop_near(v)
 
     def _behind_one(self, i: int, j: int, a: float) -> bool:
@@ -510,7 +520,7 @@ class Supervisor:
         future of its leader j while j's rear is still on the arm (beyond that, i stopping before the line
         cannot reach it). Against a free leader both brake at the limit, so the closest they come is the
         next step or where they stop."""
-        s1, v1 = self._one_step(i, a, self.ctx.speed_noise)
+        s1, v1 = self._one_step(i, a, self._u)
         stop = s1 + self._stop_far(v1)
         first, last = self._least_ends(j)
         if stop <= first - self.spacing_m + 1e-9:
@@ -527,7 +537,7 @@ class Supervisor:
         """Under noise, braking at the limit from (s_back, v_back) stops a spacing behind braking from
         (s_front, v_front), with `noise_sigmas` of the spread of the difference of the two stops
         (independent draws) rather than of each: the weaker of the two ways a spacing is accepted."""
-        if self.ctx.speed_noise <= 0:
+        if self._u <= 0:
             return False
         front_m, sigma_m = self._pair_front(s_front, v_front)
         return s_back + self._stop_far(v_back, sigma_m) <= front_m + 1e-9
@@ -549,16 +559,19 @@ class Supervisor:
         step while j's rear is on the arm. Both are non-decreasing, so the walk ends at the first step off
         the arm, once the braking has stopped clear of j, or once j is a spacing beyond `stop_m` (where
         the braking stops, as `_stop_far`, which the step-by-step sum never exceeds)."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        b, dt = ctx.accel_limit_mps2, ctx.dt_s
-        if j not in self._future_lists:
-            self._future_lists[j] = self._least_future(j).tolist()
-        least = self._future_lists[j]
+        ctx, u = self.ctx, self._u
+        b, dt = self._b, self._dt
+        tube = self.tubes[j]
+        least, k = tube.lo_list, self._step + 1 - tube.start  # `_least_future`, read in place
+        if k >= len(least):
+            if j not in self._future_lists:
+                self._future_lists[j] = self._least_future(j).tolist()
+            least, k = self._future_lists[j], 0
         arm_end, gap, scale = ctx.routes[j].box_entry_m + ctx.vehicle_length_m, self.spacing_m, 1.0 + u
         braking = max(1, int(math.ceil(v1 / (b * dt))))
-        mine, run, n = s1, 0.0, len(least)
+        mine, run, n = s1, 0.0, len(least) - k
         for t in range(max(braking + 1, n)):
-            lead = least[t] if t < n else least[-1]
+            lead = least[k + t] if t < n else least[-1]
             if not lead < arm_end or stop_m + 1e-6 <= lead - gap:
                 return True
             if 0 < t <= braking:
@@ -572,12 +585,12 @@ class Supervisor:
 
     def _leader_bound(self, i: int, j: int, a_p: float) -> float:
         """The largest acceleration up to a_p that keeps i behind its leader j (-inf if none does)."""
-        lim = self.ctx.accel_limit_mps2
+        lim = self._b
         if self.tubes[j] is None:  # the next step's spacing and the stop: closed form
             first, last = self._least_ends(j)
-            next_max = (first - self.spacing_m - self._obs.route_pos[i]) / self.ctx.dt_s
-            u = self.ctx.speed_noise
-            by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self.ctx.dt_s
+            next_max = (first - self.spacing_m - self._obs.route_pos[i]) / self._dt
+            u = self._u
+            by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self._dt
             by_stop = self._stop_bound(i, last - self.spacing_m)
             if u > 0 and not self.human[j]:  # or by the pair's spread (`_pair_clear`)
                 pair_last, sigma_m = self._pair_front(self._obs.route_pos[j], self._obs.speed[j])
@@ -587,12 +600,12 @@ class Supervisor:
         good = self._behind(i, j, grid)
         if not good[0]:
             return -math.inf
-        last = len(good) - 1 - int(np.argmax(good[::-1]))
+        last = len(good) - 1 - int(good[::-1].argmax())
         if last == len(good) - 1:
             return a_p
         fine = np.linspace(grid[last], grid[last + 1], 17)
         ok = self._behind(i, j, fine)
-        return float(fine[len(ok) - 1 - int(np.argmax(ok[::-1]))])
+        return float(fine[len(ok) - 1 - int(ok[::-1].argmax())])
 
     # ---- the queue at the back of an arm -----------------------------------------------------------------
     def _queues(self, obs: Observation, arms: dict[str, list[int]]) -> None:
@@ -624,11 +637,11 @@ class Supervisor:
         most the filter would let them (`_upper`)."""
         key = (i, a)
         if key not in self._room_memo:
-            u, states = self.ctx.speed_noise, []
+            u, states, lines = self._u, [], self.lines
             for m in queue.members:
                 acc = a if m == i else self._decided.get(m)
                 states.append(self._one_step(m, self._upper(m) if acc is None else acc, -u))
-            self._room_memo[key] = self._lets_in(queue.entrants, states, [self._line(m) for m in queue.members],
+            self._room_memo[key] = self._lets_in(queue.entrants, states, [lines[m] for m in queue.members],
                                                  self._step + 1, self._lead_track(queue.lead))
         return self._room_memo[key]
 
@@ -651,11 +664,11 @@ class Supervisor:
         """The most the filter lets free m accelerate this step: it can stop before its line and behind its
         leader (at least braking at the limit)."""
         if m not in self._uppers:
-            lim, leader = self.ctx.accel_limit_mps2, self._leader_of.get(m)
-            a = min(self._stop_bound(m, self._line(m)), lim)
+            lim, leader = self._b, self._leader_of.get(m)
+            a = min(self._stop_bound(m, self.lines[m]), lim)
             if leader is not None and a >= -lim:
                 a = self._leader_bound(m, leader, a)
-            self._uppers[m] = _carried_out(self._obs.speed[m], max(a, -lim), self.ctx.dt_s, self.ctx.v_max_mps)
+            self._uppers[m] = _carried_out(self._obs.speed[m], max(a, -lim), self._dt, self._vmax)
         return self._uppers[m]
 
     def _lead_track(self, j: int | None, tube: Tube | None = None) -> tuple[int, list[float], list[float]] | None:
@@ -698,7 +711,7 @@ class Supervisor:
         them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow enters
         once the last vehicle has passed the entry gate; one that never could just waits. The witness ends
         as soon as the last entrant would be admitted: from then on the queue only moves away from it."""
-        ctx, u = self.ctx, self.ctx.speed_noise
+        ctx, u = self.ctx, self._u
         s = [x[0] for x in states]
         nominal = [x[1] / (1.0 - u) for x in states]
         lines, pending = list(lines), list(entrants)
@@ -717,8 +730,8 @@ class Supervisor:
                 if self.human[e]:
                     return True  # what comes in behind a human driver is its to answer
                 s.append(ctx.entry_pos_m)
-                nominal.append(ctx.scenario.vehicles[e].entry_speed_mps)
-                lines.append(self._line(e))
+                nominal.append(self.entry_speeds[e])
+                lines.append(self.lines[e])
                 continue
             moved = self._queue_step(s, nominal, lines, lead, t)
             t += 1
@@ -732,8 +745,8 @@ class Supervisor:
         """One step of `_lets_in`'s queue, in place: each vehicle accelerates at the limit, lowered so
         that at the fastest noise it can still stop before its line and behind where the one ahead can be
         at the least (the lead's track for the first); progress at the slowest noise. Whether any moved."""
-        u, dt, vmax, far, gap = self.ctx.speed_noise, self._dt, self._vmax, self.far_room_m, self.spacing_m
-        bd, up, down = self.ctx.accel_limit_mps2 * dt, 1.0 + u, 1.0 - u
+        u, dt, vmax, far, gap = self._u, self._dt, self._vmax, self.far_room_m, self.spacing_m
+        bd, up, down = self._b * dt, 1.0 + u, 1.0 - u
         a_s = a_v = None
         moved = False
         for k, pos in enumerate(s):
@@ -758,7 +771,7 @@ class Supervisor:
 
     def _within(self, want: float, room_m: float) -> float:
         """A nominal speed `want`, lowered where need be so that the fastest next speed stops within room_m."""
-        u, dt, vmax = self.ctx.speed_noise, self._dt, self._vmax
+        u, dt, vmax = self._u, self._dt, self._vmax
         fast = min(want * (1.0 + u), vmax)
         if room_m < self.far_room_m and fast * dt + self._stop_far(fast) > room_m + 1e-9:
             want = min(want, max(self._max_speed_within(room_m), 0.0) / (1.0 + u))
@@ -770,7 +783,7 @@ class Supervisor:
         wall, least = at
         if wall == math.inf:
             return want
-        u, dt = self.ctx.speed_noise, self._dt
+        u, dt = self._u, self._dt
         want = min(want, max(wall - pos, 0.0) / dt / (1.0 + u))
         if want * (1.0 + u) > least:
             excess = self._within(want - least / (1.0 + u), wall - pos - least * dt)
@@ -781,8 +794,8 @@ class Supervisor:
         """Entrant e, entering at step t at its speed, can stop a spacing behind where the last of the
         queue can stop at the least (or, noise apart, by the spread of their difference, `_pair_clear`),
         and the last is a spacing beyond the entry; with no queue, behind the lead's track."""
-        ctx, u = self.ctx, self.ctx.speed_noise
-        entry, v_e = ctx.entry_pos_m, ctx.scenario.vehicles[e].entry_speed_mps
+        ctx, u = self.ctx, self._u
+        entry, v_e = ctx.entry_pos_m, self.entry_speeds[e]
         if not s:
             wall, least = _track_at(lead, t) if lead is not None else (math.inf, 0.0)
             return wall == math.inf or (entry <= wall + 1e-9
@@ -804,9 +817,9 @@ class Supervisor:
 
     # ---- a committed vehicle ---------------------------------------------------------------------------
     def _committed_accel(self, i: int, a_p: float) -> float:
-        lim, tube = self.ctx.accel_limit_mps2, self.tubes[i]
+        lim, tube = self._b, self.tubes[i]
         k = self._step + 1 - tube.start
-        if k > len(tube.lo):  # its slow edge has left the route and it has not (noise beyond the sigmas)
+        if k > len(tube.lo_list):  # its slow edge has left the route and it has not (noise beyond the sigmas)
             self._flag(i)
             return lim
         a_hi = self._fast_bound(i, tube, k) if tube.offered else math.inf  # else: full acceleration
@@ -827,24 +840,24 @@ class Supervisor:
         if not good[-1]:
             self._flag(i)
             return max(min(lim, a_hi), -lim)
-        j = int(np.argmax(good))
+        j = int(good.argmax())
         fine = np.linspace(grid[j - 1], grid[j], 17)
         return float(fine[int(np.argmax(ok(fine)))])
 
     def _fast_bound(self, i: int, tube: Tube, k: int) -> float:
         """The largest acceleration that keeps i behind its fast edge next step (fastest noise); inf once
         the edge has left the route."""
-        ctx, obs, hi = self.ctx, self._obs, tube.hi_list
-        if k >= len(hi) or hi[k] >= ctx.routes[i].length_m:
+        obs, hi, dt = self._obs, tube.hi_list, self._dt
+        if k >= len(hi) or hi[k] >= self.route_len[i]:
             return math.inf
-        return ((hi[k] - obs.route_pos[i]) / ctx.dt_s / (1.0 + ctx.speed_noise) - obs.speed[i]) / ctx.dt_s
+        return ((hi[k] - obs.route_pos[i]) / dt / (1.0 + self._u) - obs.speed[i]) / dt
 
     def _keeps_tube_quick(self, i: int, a: float, tube: Tube, k: int) -> bool | None:
         """`_keeps_tube` for one acceleration without arrays where a bound settles it (None: it does not).
         Beyond its slack the slow edge moves on no faster than full acceleration from `lo_speed`, so i,
         from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
-        ctx, obs, hi, lo_list = self.ctx, self._obs, tube.hi_list, tube.lo_list
-        u, dt, vmax = ctx.speed_noise, self._dt, self._vmax
+        obs, hi, lo_list = self._obs, tube.hi_list, tube.lo_list
+        u, dt, vmax = self._u, self._dt, self._vmax
         s, w = obs.route_pos[i], obs.speed[i] + a * dt
         if k < len(hi) and hi[k] < self.route_len[i]:  # the fast edge, while it is on the route
             fast = w * (1.0 + u)
@@ -861,15 +874,15 @@ class Supervisor:
         edge_speed = speeds[k] if k < len(speeds) else speeds[-1]
         if v1 >= edge_speed - 1e-9:
             return True
-        lim = ctx.accel_limit_mps2
+        lim = self._b
         lag = _lag_m(v1, lim, dt, vmax) - _lag_m(edge_speed, lim, dt, vmax)
         return True if s1 - lo0 >= (1.0 - u) * lag + 1e-9 else None
 
     def _least_keeping(self, i: int, tube: Tube, k: int, lo: np.ndarray) -> float:
         """The least acceleration `_keeps_tube_quick` accepts (its position and lag bounds both rise with
         the next speed; bisection on that speed)."""
-        ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
-        dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
+        u, obs = self._u, self._obs
+        dt, vmax, lim = self._dt, self._vmax, self._b
         s, v = obs.route_pos[i], obs.speed[i]
         if len(lo) == 0:
             return -lim
@@ -893,12 +906,12 @@ class Supervisor:
         ctx, u, obs = self.ctx, self.ctx.speed_noise, self._obs
         dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
         v, s = obs.speed[i], obs.route_pos[i]
-        fast = s + np.clip((v + a * dt) * (1.0 + u), 0.0, vmax) * dt
+        fast = s + ((v + a * dt) * (1.0 + u)).clip(0.0, vmax) * dt
         edge = tube.hi[k] if k < len(tube.hi) and tube.hi[k] < ctx.routes[i].length_m else np.inf  # beyond: gone
         ok = fast <= edge + 1e-6
         if len(lo) == 0:
             return ok  # the slow edge has left the route
-        v1 = np.clip((v + a * dt) * (1.0 - u), 0.0, vmax)
+        v1 = ((v + a * dt) * (1.0 - u)).clip(0.0, vmax)
         s1 = s + v1 * dt
         ok &= s1 >= lo[0] - 1e-9
         ahead = v1 >= tube.lo_speed[min(k, len(tube.lo_speed) - 1)] - 1e-9
@@ -906,8 +919,8 @@ class Supervisor:
         if check.any() and len(lo) > 1:
             m = np.arange(1, len(lo))
             w = np.minimum(v1[check, None] + m * lim * dt, vmax) * (1.0 - u)
-            mine = s1[check, None] + dt * np.cumsum(w, axis=1)
-            ok[check] = np.all(mine >= lo[None, 1:] - 1e-9, axis=1)
+            mine = s1[check, None] + dt * w.cumsum(axis=1)
+            ok[check] = (mine >= lo[None, 1:] - 1e-9).all(axis=1)
         return ok
 
     def _commit(self, i: int) -> bool:
@@ -930,8 +943,9 @@ class Supervisor:
         end = route.length_m + 1e-6
         hi = np.concatenate(([s], go_positions(s, v, a, dt, vmax, u, end, compound=True)))
         slow, slow_speed = self._slow_edge(s, v, self.cover[i].last_s_m, end)
-        slow = np.concatenate(([s] * self.slack_steps, slow))
-        slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
+        if self.slack_steps:
+            slow = np.concatenate(([s] * self.slack_steps, slow))
+            slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
         brake = np.concatenate(([s], brake_positions(s, v, a, dt, 1.0 - u)))
         n = max(len(slow), len(brake))
         lo = np.maximum(padded(slow, n), padded(brake, n))
@@ -952,7 +966,7 @@ class Supervisor:
             pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m + cap + 1.0, pause)
             margin, _ = self._noise_margin(pos, speed, clear_m)
         low = np.maximum.accumulate(pos - margin)
-        last = int(np.searchsorted(low, end_m, side="left"))
+        last = int(low.searchsorted(end_m, side="left"))
         return low[:last + 1], speed[:last + 1]
 
     def _noise_margin(self, pos: np.ndarray, speed: np.ndarray, clear_m: float) -> tuple[np.ndarray, float]:
@@ -964,7 +978,7 @@ class Supervisor:
         that cap [m]."""
         ctx, u, c = self.ctx, self.ctx.speed_noise, self.cfg
         spread = c.noise_sigmas * np.concatenate(([0.0], go_spread_m(speed[1:], ctx.dt_s, u)))
-        k = min(int(np.searchsorted(pos, clear_m, side="left")), len(pos) - 1)
+        k = min(int(pos.searchsorted(clear_m, side="left")), len(pos) - 1)
         lag_mps = c.noise_sigmas * u / math.sqrt(3.0) * math.sqrt(float(np.sum(speed[1:k + 1] ** 2)))
         cap = float(spread[k]) + lag_mps * lag_mps / (2.0 * ctx.accel_limit_mps2) + lag_mps * ctx.dt_s
         return np.minimum(spread, cap), cap
@@ -981,7 +995,7 @@ class Supervisor:
             speeds, pos = slow_profiles(s, v, hold[rows], ramp_from[rows], route.length_m, dt, vmax, lim)
             free = self._free_rows(i, pos)
             for w, p in zip(speeds[free], pos[free]):
-                last = int(np.searchsorted(p, route.length_m, side="right")) + 1
+                last = int(p.searchsorted(route.length_m, side="right")) + 1
                 tube = self._profile_tube(i, p[:last], w[:last])
                 if self._queue_clear(i, tube) and self._take(i, tube):
                     return True
@@ -993,8 +1007,8 @@ class Supervisor:
         held cells of i's tiles."""
         n = pos.shape[1]
         tiles, s_in, s_out = self._stretches(i, pos[0, 0])
-        k_in = np.array([np.searchsorted(row, s_in, side="left") for row in pos]) - 1
-        k_out = np.minimum(np.array([np.searchsorted(row, s_out, side="left") for row in pos]), n - 1)
+        k_in = np.array([row.searchsorted(s_in, side="left") for row in pos]) - 1
+        k_out = np.minimum(np.array([row.searchsorted(s_out, side="left") for row in pos]), n - 1)
         first, last = self._windows(self._step, k_in, k_out, tiles)
         free = self.table.free_windows(tiles, first, last)
         if self.humans:  # and out of each tile before a human driver may be in it
@@ -1004,7 +1018,7 @@ class Supervisor:
     def _profile_tube(self, i: int, pos: np.ndarray, speed: np.ndarray) -> Tube:
         """An offered profile as a tube: both edges the profile, except that once the box's tiles are
         cleared the slow edge pauses for `exit_slack_s` (freedom on the exit lane, no tile time)."""
-        c = min(int(np.searchsorted(pos, self.cover[i].last_s_m, side="left")), len(pos) - 1)
+        c = min(int(pos.searchsorted(self.cover[i].last_s_m, side="left")), len(pos) - 1)
         pause = int(round(self.cfg.exit_slack_s / self.ctx.dt_s))
         lo = np.concatenate((pos[:c + 1], np.full(pause, pos[c]), pos[c + 1:]))
         lo_speed = np.concatenate((speed[:c + 1], np.full(pause, speed[c]), speed[c + 1:]))
@@ -1047,13 +1061,13 @@ class Supervisor:
         """(step, tile) cells of a tube: from the fast edge's entry to the slow edge's exit of each stretch,
         widened by its tile's time buffer."""
         tiles, s_in, s_out = self._stretches(i, tube.hi[0])
-        k_in = np.searchsorted(tube.hi, s_in, side="left") - 1
-        k_out = np.minimum(np.searchsorted(tube.lo, s_out, side="left"), len(tube.lo) - 1)
+        k_in = tube.hi.searchsorted(s_in, side="left") - 1
+        k_out = np.minimum(tube.lo.searchsorted(s_out, side="left"), len(tube.lo) - 1)
         first, last = self._windows(tube.start, k_in, k_out, tiles)
         counts = last - first + 1
-        offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        cells = (np.repeat(first, counts) + offsets, np.repeat(tiles, counts))
-        order = np.argsort(s_out, kind="stable")
+        offsets = np.arange(counts.sum()) - (counts.cumsum() - counts).repeat(counts)
+        cells = (first.repeat(counts) + offsets, tiles.repeat(counts))
+        order = s_out.argsort(kind="stable")
         return cells, (s_out[order], tiles[order], first[order], last[order])
 
     def _stretches(self, i: int, from_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1066,6 +1080,8 @@ class Supervisor:
                  tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First and last step held for each stretch: from the step before its entry (`k_in` steps after
         `start`) to its exit (`k_out`), widened by its tile's time buffer."""
+        if not self.ctx.speed_noise > 0:  # no time buffers (`reset`): the steps as they are
+            return start + np.maximum(k_in, 0), start + k_out
         pad = self.buffer_steps[tiles]
         first = start + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
         last = start + np.ceil(k_out + pad).astype(np.int64)
@@ -1084,13 +1100,13 @@ class Supervisor:
         both = ~np.isnan(hi_i) & ~np.isnan(lo_j)
         if ri.origin == rj.origin:
             on_arm = both if ri.route_id == rj.route_id else both & (lo_j - ctx.vehicle_length_m < rj.box_entry_m)
-            if np.any(hi_i[on_arm] > lo_j[on_arm] - self.spacing_m + 1e-9):
+            if (hi_i[on_arm] > lo_j[on_arm] - self.spacing_m + 1e-9).any():
                 return False
         if ri.destination == rj.destination and ri.origin != rj.origin:
             xi_hi, xi_lo, xj_hi, xj_lo = hi_i - ri.box_exit_m, lo_i - ri.box_exit_m, hi_j - rj.box_exit_m, lo_j - rj.box_exit_m
             near = both & ~np.isnan(hi_j) & ((xi_hi >= -ctx.vehicle_length_m) | (xj_hi >= -ctx.vehicle_length_m))
-            i_behind = np.all(xi_hi[near] <= xj_lo[near] - self.spacing_m + 1e-9)
-            j_behind = np.all(xj_hi[near] <= xi_lo[near] - self.spacing_m + 1e-9)
+            i_behind = (xi_hi[near] <= xj_lo[near] - self.spacing_m + 1e-9).all()
+            j_behind = (xj_hi[near] <= xi_lo[near] - self.spacing_m + 1e-9).all()
             return bool(i_behind or j_behind)
         return True
 
@@ -1105,7 +1121,7 @@ class Supervisor:
             pos = obs.route_pos[i] if obs.status_codes[i] == DRIVING else math.inf
             if pos <= self.release_at[i]:  # not past its next stretch yet
                 continue
-            done = int(np.searchsorted(s_out, pos, side="left"))
+            done = int(s_out.searchsorted(pos, side="left"))
             for k in range(self.released[i], done):
                 if last[k] > step:
                     col = owner[max(first[k], step + 1):last[k] + 1, tiles[k]]
@@ -1179,14 +1195,30 @@ def _lag_m(v: float, a: float, dt: float, v_max: float) -> float:
 
 
 def _max_speed_stopping_within(room_m: float, b: float, dt: float, scale: float) -> float:
-    """The largest speed v1 with v1 dt + stop_distance_m(v1) <= room_m (-1 if room_m < 0): for m whole
-    braking steps that is linear in v1, so try the m near the continuous answer."""
+    """The largest speed v1 with v1 dt + stop_distance_m(v1) <= room_m (-1 if room_m < 0). That distance
+    rises with v1, continuous and linear for each number m of whole braking steps: find the m whose first
+    speed m b dt still fits and solve its piece. Near a piece's end the tolerances of `_pieces_answer`
+    decide, so it answers there."""
     if room_m < -1e-6:
         return -1.0
     room_m, bd = max(room_m, 0.0), b * dt
-    guess = max(0.0, (-dt + math.sqrt(dt * dt + 2 * scale * room_m / b)) * b / scale)
+    half = scale * dt * bd / 2  # the distance at m b dt is m bd dt + half m (m - 1)
+    lin = dt * bd - half
+    m = int((-lin + math.sqrt(lin * lin + 4.0 * half * room_m)) / (2.0 * half))
+    while m > 0 and m * bd * dt + half * m * (m - 1) > room_m:
+        m -= 1
+    while (m + 1) * bd * dt + half * (m + 1) * m <= room_m:
+        m += 1
+    if min((m + 1) * bd * dt + half * (m + 1) * m - room_m, room_m - m * bd * dt - half * m * (m - 1)) < 1e-6:
+        return _pieces_answer(room_m, bd, dt, scale, range(max(0, m - 2), m + 3))
+    v1 = (room_m + scale * dt * bd * m * (m + 1) / 2) / (dt + scale * dt * m)
+    return min(v1, (m + 1) * bd)
+
+
+def _pieces_answer(room_m: float, bd: float, dt: float, scale: float, pieces) -> float:
+    """`_max_speed_stopping_within` from the candidate pieces: each one's solution where it lies in it."""
     best = 0.0
-    for m in range(max(0, int(guess / bd) - 2), int(guess / bd) + 3):
+    for m in pieces:
         v1 = (room_m + scale * dt * bd * m * (m + 1) / 2) / (dt + scale * dt * m)
         if m <= v1 / bd + 1e-9 and (v1 / bd < m + 1 or m == 0 and v1 < bd):
             best = max(best, min(v1, (m + 1) * bd))

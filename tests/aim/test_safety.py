@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from aim.safety import (FilterConfig, SafetyFilter, Supervisor, brake_spread_m, go_spread_m, next_speed, slow_edge,
-                        stop_distance_m)
+from aim.safety import (FilterConfig, SafetyFilter, Supervisor, _max_speed_stopping_within, _pieces_answer,
+                        brake_spread_m, go_spread_m, next_speed, slow_edge, stop_distance_m)
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
@@ -337,6 +337,23 @@ def test_the_spacing_of_two_braking_vehicles_keeps_sigmas_of_their_difference(wo
         assert short > 0.05
     assert math.isclose(np.std(gap), math.hypot(brake_spread_m(v, B, DT, u), brake_spread_m(v, B, DT, u)),
                         rel_tol=0.1)
+
+
+def test_the_largest_speed_that_stops_within_a_room_is_the_largest_and_stops_within_it():
+    # the piece found directly, against every piece tried; and by the definition: the speed fits, a
+    # little more does not. Rooms at each piece's first speed and a hair either side are the hard ones.
+    bd = B * DT
+    reach = lambda v: v * DT + stop_distance_m(v, B, DT, 1.0)
+    rng = np.random.default_rng(3)
+    starts = [reach(m * bd) for m in range(120)]
+    rooms = [x + e for x in starts for e in (0.0, 1e-12, -1e-12, 1e-7, -1e-7, 1e-6, -1e-6)]
+    rooms += rng.uniform(0.0, 150.0, 5_000).tolist() + [-1e-7, -1e-5]
+    for room in rooms:
+        v = _max_speed_stopping_within(room, B, DT, 1.0)
+        assert v == _pieces_answer(max(room, 0.0), bd, DT, 1.0, range(200)) if room >= -1e-6 else v == -1.0
+        if room >= 0.0:
+            assert reach(v) <= room + 1e-9
+            assert reach(v + 1e-6) > room
 
 
 def test_filtering_a_controller_sumo_drives_is_refused():
