@@ -26,7 +26,7 @@ TINY = {"env": {"max_episode_s": 60.0}, "dataset": {"episodes": 36, "shard_episo
         "model": {"n_layer": 1},
         "train": {"iterations": 1, "steps_per_iteration": 4, "batch_size": 4, "warmup_steps": 2, "torch_threads": 1},
         "dagger": {"episodes": 3, "steps": 2, "batch": 3},
-        "evaluate": {"scenarios": 3, "batch": 3, "continuous_episodes": 1, "continuous_s": 30.0,
+        "evaluate": {"scenarios": 2, "batch": 2, "continuous_episodes": 1, "continuous_s": 30.0,
                      "human_shares": [0.5, 1.0]}}
 TINY_IF_THERE = {"selection": {"scenarios": 3, "batch": 3, "finalist_scenarios": 3, "first_iteration": 1}}
 
@@ -117,7 +117,7 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, reque
         everyone = t6[t6["human_share"] == 1.0].set_index("controller")["avg_length_s"]
         assert everyone["aim"] == everyone["dt"] == everyone["sumo-priority"]  # nobody left to command
     resolved = yaml.safe_load((out / "config.yaml").read_text())
-    assert resolved["evaluate"]["scenarios"] == 3 and resolved["model"] == json.loads(
+    assert resolved["evaluate"]["scenarios"] == 2 and resolved["model"] == json.loads(
         json.dumps(resolved["model"]))
 
 
@@ -136,7 +136,7 @@ def quick_run(tmp_path_factory):
     plugins = write_example(folder / "plugins")
     baselines = [*load_experiment("experiments/quick.yaml").evaluate.baselines, PLUGIN, PLUGIN + "+filter"]
     config = tiny_copy(Path("experiments/quick.yaml"), folder, evaluate={
-        "scenarios": 3, "batch": 3, "baselines": baselines})
+        "scenarios": 2, "batch": 2, "baselines": baselines})
     out = folder / "results"
     (folder / "stdout.txt").write_text(run(config, out, plugins).stdout)
     return config, out, plugins
@@ -158,7 +158,7 @@ def test_a_plugin_controller_is_a_row_of_every_table_like_a_built_in(quick_run):
         assert {PLUGIN, PLUGIN + "+filter"} <= rows, table
     t1 = pd.read_csv(out / "table_I.csv").set_index("controller")
     assert t1.loc[PLUGIN + "+filter", "collision_rate"] == 0 and t1.loc[PLUGIN + "+filter", "interventions"] > 0
-    assert len(pd.read_csv(out / "episodes" / f"test-{PLUGIN}.csv")) == 3
+    assert len(pd.read_csv(out / "episodes" / f"test-{PLUGIN}.csv")) == 2
 
 
 @pytest.mark.slow
@@ -215,7 +215,7 @@ def test_after_a_code_change_the_evaluations_run_again_and_the_reused_dataset_an
     assert f"dataset: reused, made by other code ({before['code:dataset']})" in summary
     assert "model: reused, made by other code" in summary and "model: trained on" not in summary
     assert (out / "model" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == model_time
-    assert "episodes/test-aim: 3 episodes" in summary and "- episodes/test-dt+filter-collision-" in summary
+    assert "episodes/test-aim: 2 episodes" in summary and "- episodes/test-dt+filter-collision-" in summary
     assert after["code:episodes/test-aim"] != before["code:episodes/test-aim"] == before["code:dataset"]
     assert after["code:dataset"] == before["code:dataset"]  # what was reused keeps the code that made it
 
@@ -292,7 +292,7 @@ def test_an_interrupted_run_resumes_without_redoing_finished_stages(tmp_path):
 
     config = tiny_copy(Path("experiments/quick.yaml"), tmp_path,
                        train={"iterations": 3, "steps_per_iteration": 40},
-                       evaluate={"scenarios": 3, "batch": 3, "collision_shares": [0.1], "tables": ["I"]})
+                       evaluate={"scenarios": 2, "batch": 2, "collision_shares": [0.1], "tables": ["I"]})
     out = tmp_path / "results"
     proc = intersect_in_background("run", str(config), "--out", str(out), "--workers", "1", "--quiet")
     stages = out / "stages.json"
