@@ -406,9 +406,6 @@ class Supervisor:
         self.stats.infeasible += 1
         self._flagged.add(i)
 
-    def _line(self, i: int) -> float:
-        return self.lines[i]
-
     def _one_step(self, i: int, a: float, u: float) -> tuple[float, float]:
         obs, dt = self._obs, self._dt
         v1 = next_speed(obs.speed[i], a, dt, self._vmax, u)
@@ -420,8 +417,7 @@ class Supervisor:
         another vehicle's independent stop of that spread (the pair's spacing, `_pair_clear`)."""
         u, b, dt = self._u, self._b, self._dt
         if u <= 0:
-            m = int(v / (b * dt) + 1e-9)  # `stop_distance_m` at scale 1, inline: it is asked very often
-            return dt * (m * v - b * dt * m * (m + 1) / 2) if m > 0 else 0.0
+            return stop_distance_m(v, b, dt, 1.0)
         sigma = brake_spread_m(v, b, dt, u)
         if other_sigma_m > 0:
             sigma = math.hypot(sigma, other_sigma_m)
@@ -658,7 +654,7 @@ class Supervisor:
         """`_lets_in` of a queue of `members` where they are now."""
         obs = self._obs
         states = [(obs.route_pos[m], obs.speed[m]) for m in members]
-        return self._lets_in(entrants, states, [self._line(m) for m in members], self._step, lead)
+        return self._lets_in(entrants, states, [self.lines[m] for m in members], self._step, lead)
 
     def _upper(self, m: int) -> float:
         """The most the filter lets free m accelerate this step: it can stop before its line and behind its
@@ -943,9 +939,8 @@ class Supervisor:
         end = route.length_m + 1e-6
         hi = np.concatenate(([s], go_positions(s, v, a, dt, vmax, u, end, compound=True)))
         slow, slow_speed = self._slow_edge(s, v, self.cover[i].last_s_m, end)
-        if self.slack_steps:
-            slow = np.concatenate(([s] * self.slack_steps, slow))
-            slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
+        slow = np.concatenate(([s] * self.slack_steps, slow))
+        slow_speed = np.concatenate(([v] * self.slack_steps, slow_speed))
         brake = np.concatenate(([s], brake_positions(s, v, a, dt, 1.0 - u)))
         n = max(len(slow), len(brake))
         lo = np.maximum(padded(slow, n), padded(brake, n))
@@ -1080,8 +1075,6 @@ class Supervisor:
                  tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First and last step held for each stretch: from the step before its entry (`k_in` steps after
         `start`) to its exit (`k_out`), widened by its tile's time buffer."""
-        if not self.ctx.speed_noise > 0:  # no time buffers (`reset`): the steps as they are
-            return start + np.maximum(k_in, 0), start + k_out
         pad = self.buffer_steps[tiles]
         first = start + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
         last = start + np.ceil(k_out + pad).astype(np.int64)
@@ -1144,7 +1137,7 @@ class Supervisor:
         def track(j: int) -> tuple[int, np.ndarray] | None:
             tube = tubes.get(j, self.tubes[j])
             return None if tube is None else (tube.start, tube.hi)
-        return commanded_earliest(self._step, track, self._line)
+        return commanded_earliest(self._step, track, self.lines.__getitem__)
 
     def _clear_of_humans(self, i: int, tube: Tube, cells: tuple[np.ndarray, np.ndarray]) -> bool:
         """i's tube keeps out of every human driver's way (`Humans.clear_of`)."""
@@ -1168,7 +1161,7 @@ class Supervisor:
                     raise InvariantError(f"step {step}: committed vehicle {i} at {s:.3f} m outside its tube "
                                          f"[{lo:.3f}, {hi:.3f}]")
             elif step > self.entry_steps[i] or not ctx.continuous:
-                line = ctx.routes[i].box_entry_m - self.cfg.stop_margin_m
+                line = self.lines[i]
                 if s + self._stop_far(v) > line + 1e-6:
                     raise InvariantError(f"step {step}: free vehicle {i} at {s:.3f} m, {v:.3f} m/s cannot stop "
                                          f"before {line:.3f} m")

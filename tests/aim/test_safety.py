@@ -262,7 +262,7 @@ def test_a_vehicle_whose_follower_was_left_without_a_safe_action_leaves_it_what_
     if restorable:
         assert room(accel) and not room(accel - 1e-3)
     else:
-        assert not room(1.5) and accel == pytest.approx(min(1.5, sup._stop_bound(0, sup._line(0))))
+        assert not room(1.5) and accel == pytest.approx(min(1.5, sup._stop_bound(0, sup.lines[0])))
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.02])
