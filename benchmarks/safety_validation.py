@@ -2,12 +2,13 @@
 
 Usage: python benchmarks/safety_validation.py --controller aim+filter [--runs 5:1000,3:300,8:300,12:300]
        [--noise 0.02] [--flow 10] [--model RUN] [--check-invariant] [--workers 2]
-       [--human-share P --human-sigma S]
+       [--human-share P --human-sigma S] [--seed K]
 
 Prints one line per (network, vehicles): collisions by either check (SUMO's, geometric), stuck
 episodes, the largest executed |acceleration|, mean length and delay and, for a filtered controller,
 its interventions and the vehicle-steps it found no safe action for. `--flow N` adds N continuous-flow
 runs per network (300 s of arrivals, a collision removes its vehicles and the run goes on).
+`--seed` draws other test scenarios than the tables' (seed 0), to check on scenarios no one tuned for.
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ def main() -> None:
     p.add_argument("--human-share", type=float, default=0.0, help="share of human-driven vehicles")
     p.add_argument("--human-sigma", type=float, default=0.0, help="their driver imperfection")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0, help="the test scenarios' seed")
     args = p.parse_args()
     runs = parse_runs(p, args.runs)
     fcfg = FilterConfig(check_invariant=args.check_invariant)
@@ -64,23 +66,23 @@ def main() -> None:
         for n, m in runs:
             start = time.perf_counter()
             scen = ScenarioConfig(n_vehicles=n, human_share=args.human_share, human_sigma=args.human_sigma)
-            job = SimulateJob(controller=args.controller, scenarios=m, env=env, scenario=scen,
+            job = SimulateJob(controller=args.controller, scenarios=m, seed=args.seed, env=env, scenario=scen,
                               model_path=args.model, filter=fcfg, batch=50)
             ep, _ = simulate(job, workers=args.workers, progress=False)
             mix = f" humans={args.human_share} sigma={args.human_sigma}" if args.human_share else ""
-            report(f"{args.controller} {network} vehicles={n} noise={args.noise}{mix} scenarios={m}", ep,
-                   time.perf_counter() - start)
+            label = f"{args.controller} {network} vehicles={n} noise={args.noise}{mix} seed={args.seed}"
+            report(f"{label} scenarios={m}", ep, time.perf_counter() - start)
         if args.flow:
             start = time.perf_counter()
             flow_env = EnvConfig(network=network, speed_noise=args.noise, max_in_area=5, admit_until_s=300.0,
                                  max_episode_s=420.0, end_on_collision=False, remove_collided=True)
-            job = SimulateJob(controller=args.controller, scenarios=args.flow, env=flow_env,
+            job = SimulateJob(controller=args.controller, scenarios=args.flow, seed=args.seed, env=flow_env,
                               scenario=ScenarioConfig(flow_s=300.0, flow_rate_vps=0.5, human_share=args.human_share,
                                                       human_sigma=args.human_sigma), model_path=args.model,
                               filter=fcfg, batch=args.flow)
             ep, _ = simulate(job, workers=args.workers, progress=False)
-            report(f"{args.controller} {network} continuous 300 s noise={args.noise} runs={args.flow}", ep,
-                   time.perf_counter() - start)
+            label = f"{args.controller} {network} continuous 300 s noise={args.noise} seed={args.seed}"
+            report(f"{label} runs={args.flow}", ep, time.perf_counter() - start)
 
 
 if __name__ == "__main__":

@@ -32,9 +32,9 @@ MAX_SCENARIOS = 10_000_000
 """Scenarios one simulation may ask for: more is refused before any runs."""
 EPISODE_COLUMNS = ("scenario", "network", "controller", "vehicles", "humans", "seed", "stream", "length_s",
                    "return", "collision", "collision_sumo", "collision_geometric", "collisions",
-                   "collision_with_human", "mean_delay_s", "stopped_share", "stuck", "vehicles_entered",
-                   "vehicles_left", "steps", "max_abs_accel_mps2", "interventions", "mean_correction_mps2",
-                   "filter_infeasible")
+                   "collision_with_human", "mean_delay_s", "mean_delay_automated_s", "mean_delay_human_s",
+                   "stopped_share", "stuck", "vehicles_entered", "vehicles_left", "steps", "max_abs_accel_mps2",
+                   "interventions", "mean_correction_mps2", "filter_infeasible")
 TRAJECTORY_COLUMNS = ("scenario", "time_s", "vehicle", "route", "x_m", "y_m", "speed_mps", "angle_deg",
                       "route_pos_m", "length_m", "width_m", "accel_mps2")
 

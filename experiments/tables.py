@@ -176,9 +176,10 @@ def table_v(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
 
 
 def table_vi(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
-    """Per share of human drivers and controller: the test scenarios' metrics, the share of episodes
-    with a collision involving a human driver, and the mean length against the best of SUMO's own
-    rules in the same row (negative: shorter)."""
+    """Per share of human drivers and controller: the test scenarios' metrics, the mean delay of the
+    commanded vehicles and of the human drivers apart (which of them the coordination costs or saves
+    time), the share of episodes with a collision involving a human driver, and the mean length against
+    the best of SUMO's own rules in the same row (negative: shorter)."""
     rows = []
     for share in cfg.evaluate.human_shares:
         setting = human_setting(cfg, share)
@@ -186,6 +187,8 @@ def table_vi(cfg: ExperimentConfig, frames: dict) -> pd.DataFrame:
         sumo = [f["length_s"].mean() for c, f in found.items() if not traits(c).drives]
         for c, f in found.items():
             rows.append({"human_share": share, "controller": c, **metrics_row(f),
+                         "delay_automated_s": round(f["mean_delay_automated_s"].mean(), 2),
+                         "delay_human_s": round(f["mean_delay_human_s"].mean(), 2),
                          "collision_with_human": round(f["collision_with_human"].mean(), 3),
                          "length_vs_sumo_s": round(f["length_s"].mean() - min(sumo), 2) if sumo else float("nan")})
     return pd.DataFrame(rows)

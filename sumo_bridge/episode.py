@@ -69,11 +69,16 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
     return EpisodeRecord(scenario, tuple(observations), acts, np.asarray(rewards), metrics)
 
 
+def _mean_s(delays_s: np.ndarray) -> float:
+    """Mean of the delays of the vehicles that left; NaN where none did (or there are none)."""
+    return float(np.nanmean(delays_s)) if np.any(~np.isnan(delays_s)) else float("nan")
+
+
 def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
               executed: np.ndarray) -> dict[str, float | int | bool]:
     last = observations[-1]
     all_left = sum(st == LEFT for st in last.status_codes) + env.dropped == len(last.status_codes)
-    delays = env.delays_s()
+    delays, human = env.delays_s(), np.array(env.human, dtype=bool)
     return {
         "length_s": round(last.time_s, 6),
         "return": float(rewards.sum()),
@@ -83,7 +88,9 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "collisions": len(env.collision_pairs),
         "collision_with_human": any(env.human[i] or env.human[j] for i, j in env.collision_pairs),
         "humans": sum(env.human),
-        "mean_delay_s": float(np.nanmean(delays)) if np.any(~np.isnan(delays)) else float("nan"),
+        "mean_delay_s": _mean_s(delays),
+        "mean_delay_automated_s": _mean_s(delays[~human]),
+        "mean_delay_human_s": _mean_s(delays[human]),
         "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.context.routes])),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),

@@ -116,6 +116,8 @@ def test_every_experiment_runs_end_to_end_at_a_tiny_budget(path, tmp_path, reque
         assert "optimal" not in set(t6["controller"])  # its schedule commands every vehicle
         everyone = t6[t6["human_share"] == 1.0].set_index("controller")["avg_length_s"]
         assert everyone["aim"] == everyone["dt"] == everyone["sumo-priority"]  # nobody left to command
+        alone = t6[t6["human_share"] == 1.0]
+        assert alone["delay_automated_s"].isna().all() and (alone["delay_human_s"] == alone["mean_delay_s"]).all()
     resolved = yaml.safe_load((out / "config.yaml").read_text())
     assert resolved["evaluate"]["scenarios"] == 2 and resolved["model"] == json.loads(
         json.dumps(resolved["model"]))

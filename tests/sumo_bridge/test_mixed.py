@@ -112,3 +112,14 @@ def test_collisions_with_a_human_driver_are_counted_apart(make_env):
     assert rec.metrics["collision"] and rec.metrics["collision_with_human"]
     rec = run_episode(env, Constant(1.5), _mixed((0.0, "N", "S", False), (0.0, "W", "E", False)))
     assert rec.metrics["collision"] and not rec.metrics["collision_with_human"]
+
+
+def test_the_delays_of_the_commanded_vehicles_and_of_the_human_drivers_are_reported_apart(make_env):
+    env = make_env()
+    both = run_episode(env, Constant(0.5), _mixed((0.0, "N", "S", True), (0.0, "S", "N", False))).metrics
+    auto = run_episode(env, Constant(0.5), _mixed((0.0, "S", "N", False))).metrics  # the same vehicles alone:
+    human = run_episode(env, Constant(0.5), _mixed((0.0, "N", "S", True))).metrics  # their paths never meet
+    assert both["mean_delay_automated_s"] == auto["mean_delay_s"] > 0  # a third of the free flow's acceleration
+    assert both["mean_delay_human_s"] == human["mean_delay_s"] != auto["mean_delay_s"]
+    assert both["mean_delay_s"] == pytest.approx((auto["mean_delay_s"] + human["mean_delay_s"]) / 2)
+    assert np.isnan(auto["mean_delay_human_s"]) and np.isnan(human["mean_delay_automated_s"])
