@@ -50,7 +50,11 @@ Liveness: a committed vehicle's slow edge leaves the route in bounded time, and 
 with it (a tile's cells are given back as soon as the vehicle has passed them), so a free vehicle that
 the inner controller wants to move gets a reservation once the box in front of it is free. A vehicle
 the inner controller itself holds still is moved by the filter only as far as the entrants behind it
-need room: then it waits where it was held.
+need room: then it waits where it was held. One that it only crawls towards its line (random
+accelerations do: their mean is 0) would ask for the box only once it could no longer stop, which it
+may not reach within the episode; so once a free vehicle has driven `patience_s`, any proposal to
+speed up asks for its tube, and granted it crosses at once. This overrides proposals that kept the
+invariant, and only those of a vehicle that long on the road.
 
 Noise (executed speed x (1 + u), |u| <= `speed_noise`): the next step is judged at both ends of the
 bound exactly; the fast edge compounds the bound step after step (exact, as the dynamics are
@@ -120,6 +124,11 @@ class FilterConfig:
     sample_m: float = 0.05
     commit_retry_s: float = 0.2
     """A free vehicle refused a reservation asks again after this long [s]."""
+    patience_s: float = 30.0
+    """Liveness: a free vehicle that has driven this long asks for a reservation whenever its inner
+    controller proposes to speed up, not only once it would pass the point from which it can still
+    stop, and once granted follows its tube. Else an inner controller that crawls up to the line (as
+    random accelerations do) keeps its vehicle out of a free box for as long as it crawls. 0: never [s]."""
     offers: bool = True
     """Without velocity noise, a free vehicle refused the tube of accelerating is offered the earliest
     free of AIM's slow profiles instead (slow to a hold speed at the limit, hold it, accelerate so as
@@ -152,8 +161,8 @@ class FilterConfig:
                      "human_accel_mps2", "human_decel_mps2"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"filter.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("commit_slack_s", "exit_slack_s", "noise_sigmas", "stop_margin_m", "follow_gap_m", "static_buffer_m", "time_buffer_inner_s",
-                     "time_buffer_edge_s"):
+        for name in ("patience_s", "commit_slack_s", "exit_slack_s", "noise_sigmas", "stop_margin_m", "follow_gap_m",
+                     "static_buffer_m", "time_buffer_inner_s", "time_buffer_edge_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"filter.{name} must be a finite number >= 0, got {value}")
@@ -255,6 +264,9 @@ class Supervisor:
         self.slack_steps = int(round(self.cfg.commit_slack_s / ctx.dt_s))
         self.entry_steps = [int(round(v.entry_time_s / ctx.dt_s)) for v in ctx.scenario.vehicles]
         self.next_commit = [0] * n
+        self.first_step = [-1] * n
+        """Per vehicle, the first step it was seen driving (`patience_s`)."""
+        self.patience_steps = int(round(c.patience_s / ctx.dt_s))
         self.retry_steps = max(1, int(round(self.cfg.commit_retry_s / ctx.dt_s)))
         self.offer_holds, self.offer_arrivals = offer_grid(ctx.v_max_mps, c.offer_speed_step_mps,
                                                            c.arrival_speed_fractions)
@@ -301,7 +313,10 @@ class Supervisor:
         props, out, stats = proposed.tolist(), [0.0] * len(obs.status_codes), self.stats
         speed, tubes, n_props = obs.speed, self.tubes, len(props)
         decided = self._decided
+        first = self.first_step
         for i in order:
+            if first[i] < 0:
+                first[i] = step
             a_p = props[i] if i < n_props else 0.0
             v = speed[i]
             a_p = 0.0 if a_p != a_p else (lim if a_p > lim else (-lim if a_p < -lim else a_p))
@@ -345,12 +360,15 @@ class Supervisor:
             if self._offer(i):  # it would have to wait: the earliest free profile, from here
                 return self._committed_accel(i, a_p)
         low_ok = a_p <= stop_max and lead_ok and (room is None or room(a_p))
-        if low_ok:
+        eager = a_p > 0 and self.patience_steps and self._step - self.first_step[i] >= self.patience_steps
+        if low_ok and not eager:
             return a_p
-        if front_free and a_p > stop_max and self._step >= self.next_commit[i]:
+        if front_free and (a_p > stop_max or eager) and self._step >= self.next_commit[i]:
             if self._commit(i):
                 return self._committed_accel(i, a_p)
             self.next_commit[i] = self._step + self.retry_steps
+        if low_ok:
+            return a_p
         upper = min(stop_max, a_p if lead_ok else self._leader_bound(i, leader, a_p))
         if upper < -lim - 1e-6:
             self._flag(i)

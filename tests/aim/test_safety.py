@@ -28,13 +28,13 @@ def world(make_env):
     """A supervisor on the 4-way net for a hand-made scenario: (routes by origin, destination) -> context."""
     env = make_env("four_way")
 
-    def make(pairs, noise=0.0, entry_times_s=None):
+    def make(pairs, noise=0.0, entry_times_s=None, cfg=FilterConfig()):
         times = entry_times_s or (0.0,) * len(pairs)
         vehicles = tuple(VehicleSpec(t, o, d, 10.0) for t, (o, d) in zip(times, pairs))
         env.scenario = Scenario("four_way", vehicles)
         env.vehicle_routes = tuple(env.routes[f"{o}_to_{d}"] for o, d in pairs)
         ctx = replace(env.context, speed_noise=noise)
-        sup = Supervisor(FilterConfig())
+        sup = Supervisor(cfg)
         sup.reset(ctx)
         return sup, ctx
 
@@ -102,6 +102,23 @@ def test_a_vehicle_just_unable_to_stop_is_counted_infeasible_and_braked(world):
     line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
     accel = sup.correct(observe(0.0, [at_stop_limit(line, 8.0) + 0.05], [8.0]), np.array([1.5]))
     assert accel[0] == -1.5 and sup.stats.infeasible == 1
+
+
+@pytest.mark.parametrize("patience_s", [0.0, 30.0])
+def test_a_vehicle_crawling_towards_a_free_box_is_taken_across_once_its_patience_is_out(world, patience_s):
+    sup, ctx = world([("N", "S")], cfg=FilterConfig(patience_s=patience_s))
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    s, v, committed_at = line - 20.0, 0.0, None
+    for k in range(400):  # 40 s of a crawl that never comes near the point from which it can still stop
+        accel = sup.correct(observe(k * DT, [s], [v]), np.array([0.01]))
+        if sup.tubes[0] is not None and committed_at is None:
+            committed_at = k
+            assert accel[0] == B  # its tube: away at full acceleration
+        elif committed_at is None:
+            assert accel[0] == 0.01  # until then its proposals are kept
+        v = next_speed(v, accel[0], DT, ctx.v_max_mps, 0.0)
+        s += v * DT
+    assert committed_at == (300 if patience_s else None)
 
 
 def test_the_correction_is_the_least_one_at_the_noise_bound(world):
