@@ -192,8 +192,9 @@ def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m
     if room < -1e-9 and speed_mps > 0:
         return None
     # Held at a crawl it would stand for ever before reaching the point: at most as long as the route
-    # takes at one braking step's speed, then it stands where it is.
-    cruise = min(int(room // (speed_mps * dt_s)), int(route_length_m / (step * dt_s))) if speed_mps > 0 else 0
+    # takes at one braking step's speed, then it stands where it is; slower than that (a vehicle that has
+    # all but stopped) it stands where it is at once.
+    cruise = min(int(room // (speed_mps * dt_s)), int(route_length_m / (step * dt_s))) if speed_mps >= step else 0
     k = np.arange(1, int((math.sqrt(2 * max(route_length_m - pos_m, 0.0) / accel_mps2) + v_max_mps / accel_mps2)
                           / dt_s) + 3)
     v = np.concatenate(([speed_mps], np.full(cruise, speed_mps), brake, np.minimum(k * step, v_max_mps)))

@@ -8,7 +8,8 @@ import pytest
 from aim.humans import NEVER, behind_leader, earliest_steps
 from aim.safety import FilterConfig
 from experiments.registry import make_controller
-from experiments.simulate import SimulateJob, simulate
+from experiments.simulate import SimulateJob, run_chunk, simulate
+from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import run_episode
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
 from sumo_bridge.types import DRIVING
@@ -72,3 +73,13 @@ def test_coordinators_keep_out_of_human_drivers_way(controller):
     episodes, _ = simulate(job, workers=1, progress=False)
     assert episodes.humans.sum() > 15
     assert not episodes.collision.any() and not episodes.stuck.any()
+
+
+def test_aim_sends_on_a_vehicle_that_has_all_but_stopped_behind_a_queue_a_human_driver_led():
+    """Scenario 291 of seed 20261222 on the 3-way net, a fifth of the drivers human (sigma 0.5): a commanded
+    vehicle held behind its leader stood at 4e-10 m/s, and AIM granted it a plan creeping at that speed
+    for 1,333 s (`stop_and_go`); stuck at 120 s before the fix."""
+    job = SimulateJob(controller="aim", scenarios=300, seed=20261222, env=EnvConfig(network="three_way"),
+                      scenario=ScenarioConfig(human_share=0.2, human_sigma=0.5))
+    (row, _), = run_chunk(job, [291])
+    assert row["humans"] == 1 and not row["stuck"] and row["vehicles_left"] == 5 and row["length_s"] < 60

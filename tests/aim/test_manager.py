@@ -48,6 +48,10 @@ def test_stop_and_go_stands_before_its_stop_and_leaves_from_rest():
     assert stop_and_go(40.0, 10.0, 60.0, 120.0, 0.1, 13.89, 1.5) is None  # 33 m of braking, 20 m left
     v, s, stand = stop_and_go(30.0, 0.0, 60.0, 120.0, 0.1, 13.89, 1.5)  # one standing waits where it is
     assert stand == 0 and s[0] == 30.0 and v[1] == pytest.approx(0.15)
+    # all but stopped (the simulator reports 4e-10 m/s): it stands where it is at once, as if stopped,
+    # rather than creeping on for as long as the route takes at a braking step's speed (1,333 s)
+    v, s, stand = stop_and_go(30.0, 4e-10, 60.0, 120.0, 0.1, 13.89, 1.5)
+    assert stand == 1 and s[stand] - 30.0 < 1e-9 and v[stand + 1] == pytest.approx(0.15) and len(v) < 200
 
 
 def test_free_shifts_finds_the_first_time_a_set_of_cells_is_free():
