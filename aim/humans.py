@@ -24,6 +24,11 @@ NEVER = np.iinfo(np.int64).max // 4
 
 Earliest = Callable[[int, np.ndarray], np.ndarray]
 """A coordinator's lower bound on the step at which its vehicle j's front reaches each position."""
+Committed = Callable[[int], "tuple[np.ndarray, np.ndarray] | None"]
+"""A coordinator's committed vehicle j's fastest and slowest positions from now (None: j holds nothing)."""
+_TRACK_GRID_M = 0.1
+"""Spacing of the positions at which `Humans.track` reads a human's earliest steps [m]: its fastest
+positions are rounded up to it."""
 
 
 def earliest_steps(s_m: float, v_mps: float, start_step: int, xs_m: np.ndarray, accel_mps2: float,
@@ -146,25 +151,45 @@ class Humans:
         return (last < self.block(i, automated)[tiles]).all(axis=-1)
 
     def clear_of(self, i: int, cells: tuple[np.ndarray, np.ndarray], owner: np.ndarray, automated: Earliest,
-                 following: Earliest, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float) -> bool:
+                 following: Earliest, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float,
+                 committed: Committed) -> bool:
         """Whether commanded vehicle i may take the (step, tile) `cells` and move on between `hi_m` and
         `lo_m` (from now): no cell is held when a human driver may be in its tile, it keeps its spacing
         to each human it shares a lane with, and the humans behind it on its arm, free to follow it from
         now on (`following`: the bounds with i's new reservation), can get into no tile of the table
-        `owner` before the vehicles holding it (other than those they follow) have left."""
+        `owner` before the vehicles holding it (other than those they follow) have left, and keep their
+        spacing on an exit lane they share with another committed vehicle (`committed`)."""
         steps, tiles = cells
         if (steps >= self.block(i, automated)[tiles]).any():
             return False
         for h in self.behind(i):
             if held_after(owner, self.first(h, following, cache=False), set(self.ahead(h))):
                 return False
-        return self.spaced(i, hi_m, lo_m, spacing_m)
+            if not self._spaced_from_committed(h, following, committed, spacing_m):
+                return False
+        return self.spaced(i, hi_m, lo_m, spacing_m, automated)
+
+    def _spaced_from_committed(self, h: int, bounds: Earliest, committed: Committed, spacing_m: float) -> bool:
+        """Human h, within `bounds`, keeps the spacing to every committed vehicle from another arm whose exit
+        lane it shares (`spaced_from_human`, the commanded vehicle's positions from `committed`)."""
+        routes, rh, status = self.ctx.routes, self.ctx.routes[h], self.obs.status_codes
+        if status[h] != DRIVING:
+            return True
+        held = [(rj, committed(j)) for j, rj in enumerate(routes) if not self.flags[j] and status[j] == DRIVING
+                and rj.destination == rh.destination and rj.origin != rh.origin]
+        held = [(rj, edges) for rj, edges in held if edges is not None]
+        if not held:
+            return True
+        fast, slow = self.track(h, max(len(hi) for _, (hi, _) in held), bounds, cache=False)
+        length = self.ctx.vehicle_length_m
+        return all(spaced_from_human(hi, lo, fast[:len(hi)], slow[:len(hi)], rj, rh, False, length, spacing_m)
+                   for rj, (hi, lo) in held)
 
     def behind(self, i: int) -> list[int]:
         """The humans behind i on its arm."""
         return [h for h in self.live() if i in self.ahead(h)]
 
-    def spaced(self, i: int, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float) -> bool:
+    def spaced(self, i: int, hi_m: np.ndarray, lo_m: np.ndarray, spacing_m: float, automated: Earliest) -> bool:
         """`spaced_from_human` for commanded vehicle i against every human driving on a lane it shares."""
         routes, length = self.ctx.routes, self.ctx.vehicle_length_m
         for h in self.live():
@@ -172,19 +197,34 @@ class Humans:
             ahead = h in self.ahead(i)
             if self.obs.status_codes[h] != DRIVING or not (ahead or rh.destination == ri.destination):
                 continue
-            fast, slow = self.track(h, len(hi_m))
+            fast, slow = self.track(h, len(hi_m), automated)
             if not spaced_from_human(hi_m, lo_m, fast, slow, ri, rh, ahead, length, spacing_m):
                 return False
         return True
 
-    def track(self, h: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def track(self, h: int, n: int, bounds: Earliest, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Human h's fastest and slowest positions over the next n - 1 steps (the first is now): full
-        acceleration, and braking at its hardest and then standing."""
+        acceleration, held back behind the vehicle ahead of it on its arm as `earliest` is under `bounds`
+        (a human stuck behind a commanded vehicle waiting at its line gets no further than that vehicle's
+        rear), and braking at its hardest and then standing. `cache`: `bounds` are this step's own."""
+        key = ("track", h)
+        if cache and key in self._cache and len(self._cache[key][0]) >= n:
+            fast, slow = self._cache[key]
+            return fast[:n], slow[:n]
         ctx, obs = self.ctx, self.obs
-        s, v, dt = obs.route_pos[h], obs.speed[h], ctx.dt_s
+        s, v, dt, route = obs.route_pos[h], obs.speed[h], ctx.dt_s, ctx.routes[h]
         fast = s + dt * np.cumsum(go_speeds(v, self.accel_mps2, dt, ctx.v_max_mps, 0.0, n - 1))
+        if self.ahead(h) and s < route.box_entry_m and n > 1:
+            xs = np.arange(s, route.length_m + _TRACK_GRID_M, _TRACK_GRID_M)  # the same whatever n
+            steps = self.earliest(h, xs, bounds)
+            beyond = steps.searchsorted(self.step + np.arange(1, n), side="right")  # first x out of reach
+            held = beyond < len(xs)
+            fast[held] = np.minimum(fast[held], xs[beyond[held]])
         slow = np.concatenate(([s], brake_positions(s, v, self.decel_mps2, dt, 1.0)))
-        return np.concatenate(([s], fast)), padded(slow, n)[:n]
+        out = np.concatenate(([s], fast)), padded(slow, n)[:n]
+        if cache:
+            self._cache[key] = out
+        return out
 
 
 def commanded_earliest(step: int, track: Callable[[int], tuple[int, np.ndarray] | None],

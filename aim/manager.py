@@ -191,10 +191,9 @@ def stop_and_go(pos_m: float, speed_mps: float, stop_at_m: float, route_length_m
     room = stop_at_m - pos_m - brake.sum() * dt_s
     if room < -1e-9 and speed_mps > 0:
         return None
-    # Held at a crawl it would stand for ever before reaching the point: at most as long as the route
-    # takes at one braking step's speed, then it stands where it is; slower than that (a vehicle that has
-    # all but stopped) it stands where it is at once.
-    cruise = min(int(room // (speed_mps * dt_s)), int(route_length_m / (step * dt_s))) if speed_mps >= step else 0
+    # Slower than one braking step it has all but stopped (held at such a crawl it would take for ever to
+    # reach the point): it stands where it is at once.
+    cruise = int(room // (speed_mps * dt_s)) if speed_mps >= step else 0
     k = np.arange(1, int((math.sqrt(2 * max(route_length_m - pos_m, 0.0) / accel_mps2) + v_max_mps / accel_mps2)
                           / dt_s) + 3)
     v = np.concatenate(([speed_mps], np.full(cruise, speed_mps), brake, np.minimum(k * step, v_max_mps)))
@@ -383,9 +382,17 @@ class AimController:
 
     def _clear_of_humans(self, i: int, plan: Plan, cells: tuple[np.ndarray, np.ndarray]) -> bool:
         """The plan keeps out of every human driver's way (`Humans.clear_of`)."""
-        pos = plan.pos_m[self.humans.step - plan.start_step:]
+        step = self.humans.step
+        pos = plan.pos_m[step - plan.start_step:]
+
+        def committed(j: int) -> tuple[np.ndarray, np.ndarray] | None:
+            other = self.plans[j] if j != i else None
+            if other is None or step - other.start_step >= len(other.pos_m):
+                return None
+            rest = other.pos_m[step - other.start_step:]
+            return rest, rest
         return self.humans.clear_of(i, cells, self.table.owner, self._earliest({}), self._earliest({i: plan}), pos,
-                                    pos, self.ctx.vehicle_length_m + self.cfg.follow_gap_m)
+                                    pos, self.ctx.vehicle_length_m + self.cfg.follow_gap_m, committed)
 
     def _clear_behind(self, i: int, plan: Plan) -> bool:
         """An offer slower than accelerating leaves room for whoever comes behind on the arm: every driving

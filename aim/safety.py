@@ -1159,9 +1159,16 @@ class Supervisor:
 
     def _clear_of_humans(self, i: int, tube: Tube, cells: tuple[np.ndarray, np.ndarray]) -> bool:
         """i's tube keeps out of every human driver's way (`Humans.clear_of`)."""
-        n = tube.end - self._step + 1
+        n, step = tube.end - self._step + 1, self._step
+
+        def committed(j: int) -> tuple[np.ndarray, np.ndarray] | None:
+            other = self.tubes[j] if j != i else None
+            if other is None or other.end < step:
+                return None
+            m = other.end - step + 1
+            return other.at(step, m, "hi"), other.at(step, m, "lo")
         return self.humans.clear_of(i, cells, self.table.owner, self._earliest({}), self._earliest({i: tube}),
-                                    tube.at(self._step, n, "hi"), tube.at(self._step, n, "lo"), self.spacing_m)
+                                    tube.at(step, n, "hi"), tube.at(step, n, "lo"), self.spacing_m, committed)
 
     # ---- the invariant, for tests ------------------------------------------------------------------------
     def _assert_invariant(self, obs: Observation, driving: list[int], step: int) -> None:

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from aim.humans import NEVER, behind_leader, earliest_steps
-from aim.safety import FilterConfig
+from aim.safety import FilterConfig, Supervisor
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, run_chunk, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import run_episode
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
-from sumo_bridge.types import DRIVING
+from sumo_bridge.types import DRIVING, Observation
 
 
 def test_earliest_steps_follow_full_acceleration_up_to_v_max():
@@ -83,3 +83,59 @@ def test_aim_sends_on_a_vehicle_that_has_all_but_stopped_behind_a_queue_a_human_
                       scenario=ScenarioConfig(human_share=0.2, human_sigma=0.5))
     (row, _), = run_chunk(job, [291])
     assert row["humans"] == 1 and not row["stuck"] and row["vehicles_left"] == 5 and row["length_s"] < 60
+
+
+@pytest.mark.sumo
+def test_the_filter_lets_a_vehicle_cross_ahead_of_a_human_driver_queued_behind_a_waiting_one():
+    """Scenario 291 of seed 20261222 on the 3-way net, half the drivers human (sigma 0.5): commanded vehicles
+    0 (W->S) and 2 (E->S) stood at their lines with the box empty, a human driver behind each. Vehicle 0's
+    tube was refused for the exit lane it shares with human 4, whose fastest future ignored that it stands
+    behind vehicle 2; vehicle 2, whose AIM had no plan, never asked. Stuck at 120 s before the fix."""
+    job = SimulateJob(controller="aim+filter", scenarios=300, seed=20261222, env=EnvConfig(network="three_way"),
+                      scenario=ScenarioConfig(human_share=0.5, human_sigma=0.5))
+    (row, _), = run_chunk(job, [291])
+    assert row["humans"] == 3 and not row["collision"] and not row["stuck"] and row["vehicles_left"] == 5
+    assert row["length_s"] < 60
+
+
+def _queued_behind_a_waiting_vehicle(make_env):
+    """Commanded 0 (W->S) and 1 (E->S) standing at their lines, human 2 (E->S) standing behind 1: the shape of
+    the deadlock of seed 20261222, scenario 291, made by hand."""
+    env = make_env("four_way")
+    pairs = [("W", "S"), ("E", "S"), ("E", "S")]
+    env.scenario = Scenario("four_way", tuple(VehicleSpec(0.0, o, d, 10.0, human=k == 2)
+                                              for k, (o, d) in enumerate(pairs)))
+    env.vehicle_routes = tuple(env.routes[f"{o}_to_{d}"] for o, d in pairs)
+    ctx = env.context
+    sup = Supervisor(FilterConfig())
+    sup.reset(ctx)
+    lines = [r.box_entry_m - 0.5 for r in ctx.routes]
+    pos = (lines[0], lines[1], lines[1] - 7.5)
+    zeros = (0.0,) * 3
+    obs = Observation(10.0, zeros, zeros, zeros, zeros, ((0.0, 0.0),) * 3, pos, (DRIVING,) * 3)
+    return sup, ctx, obs
+
+
+@pytest.mark.sumo
+def test_a_human_stuck_behind_a_waiting_vehicle_does_not_keep_another_from_the_exit_lane_they_share(make_env):
+    sup, ctx, obs = _queued_behind_a_waiting_vehicle(make_env)
+    sup.correct(obs, np.array([1.5, 0.0, 0.0]))
+    assert sup.tubes[0] is not None and sup.tubes[1] is None
+    fast, _ = sup.humans.track(2, 200, sup._earliest({}))
+    assert fast.max() <= sup.lines[1] - ctx.vehicle_length_m + 0.1 + 1e-9  # behind vehicle 1's rear
+
+
+@pytest.mark.sumo
+def test_the_humans_a_grant_releases_must_keep_their_spacing_to_the_committed_vehicles_of_their_exit_lane(make_env):
+    sup, ctx, obs = _queued_behind_a_waiting_vehicle(make_env)
+    sup.correct(obs, np.array([0.0, 0.0, 0.0]))
+    following = sup._earliest({1: sup._accelerating_tube(1)})
+    n = 400
+    exit_m = ctx.routes[0].box_exit_m + 20.0
+    standing = np.full(n, exit_m)
+    leaving = exit_m + ctx.v_max_mps * ctx.dt_s * np.arange(n)
+    check = sup.humans._spaced_from_committed
+    assert not check(2, following, lambda j: (standing, standing) if j == 0 else None, sup.spacing_m)
+    assert check(2, following, lambda j: (leaving, leaving) if j == 0 else None, sup.spacing_m)
+    assert check(2, following, lambda j: None, sup.spacing_m)
+    assert check(2, sup._earliest({}), lambda j: (standing, standing) if j == 0 else None, sup.spacing_m)
