@@ -722,8 +722,9 @@ class Supervisor:
         """Whether a queue at `states` (positions, speeds) at step t lets each of `entrants` in: its vehicles
         accelerating at the limit as far as each can while able to stop before its line and behind the
         one ahead (`_queue_step`), every entrant can, at its entry, stop a spacing behind where the last of
-        them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow enters
-        once the last vehicle has passed the entry gate; one that never could just waits. The witness ends
+        them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow, or one the
+        env holds past its scenario time (`EnvConfig.hold_behind_humans`), enters once the last vehicle has
+        passed the entry gate; one that never could just waits. The witness ends
         as soon as the last entrant would be admitted: from then on the queue only moves away from it."""
         ctx, u = self.ctx, self._u
         s = [x[0] for x in states]
@@ -735,7 +736,8 @@ class Supervisor:
             e = pending[0]
             if s and len(pending) == 1 and self._admits(s, nominal, e, lead, t):
                 return True  # braking from here the queue already leaves the last room; going on only adds to it
-            due = (s[-1] if s else _track_at(lead, t)[0] + self.spacing_m) >= ctx.entry_gate_m if ctx.continuous \
+            gated = ctx.continuous or self._step > self.entry_steps[e]  # the env holds it until the arm is clear
+            due = (s[-1] if s else _track_at(lead, t)[0] + self.spacing_m) >= ctx.entry_gate_m if gated \
                 else t >= self.entry_steps[e]
             if due:
                 if not self._admits(s, nominal, e, lead, t):
@@ -750,7 +752,7 @@ class Supervisor:
             moved = self._queue_step(s, nominal, lines, lead, t)
             t += 1
             if not moved and (lead is None or t + 1 - lead[0] >= len(lead[1]) - 1):  # nothing more will move
-                if ctx.continuous:
+                if gated:
                     return True
                 t = max(t, self.entry_steps[e])
         return False

@@ -56,6 +56,13 @@ class EnvConfig:
     entry_gap_m: float = 5.0
     admit_until_s: float = 0.0
     """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
+    hold_behind_humans: bool = True
+    """Mixed traffic, commanded vehicles: one due to enter an arm that a human driver entered before it
+    waits at the entry until it could stop behind the vehicle ahead of it (`IntersectionEnv._stops_behind`),
+    and the vehicles after it on the arm wait behind it. A human may brake to a stop anywhere, so nothing a
+    coordinator commands can keep room for a vehicle that enters at speed behind it; without humans the
+    coordinators keep that room themselves. The wait counts in the vehicle's delay. Under SUMO's own
+    rules every vehicle enters on time."""
 
     @property
     def entry_gate_m(self) -> float:
@@ -94,6 +101,13 @@ def sumo_seed(scenario: Scenario) -> int:
         return 0
     tag = [HUMAN_TAG, STREAM_TAGS.get(scenario.stream, 0), scenario.seed, scenario.index]
     return int(np.random.SeedSequence(tag).generate_state(1)[0] % (2**31 - 2)) + 1
+
+
+def _braking_m(speed_mps: float, decel_mps2: float, dt_s: float, scale: float) -> float:
+    """Distance covered braking at `decel_mps2` from `speed_mps` to a stop, step by step, every executed
+    speed times `scale` [m]."""
+    m = int(speed_mps / (decel_mps2 * dt_s) + 1e-9)
+    return scale * dt_s * (m * speed_mps - decel_mps2 * dt_s * m * (m + 1) / 2) if m > 0 else 0.0
 
 
 def free_flow_steps(route_pos_m: float, speed_mps: float, route: RoutePath, cfg: EnvConfig) -> int:
@@ -156,14 +170,15 @@ class IntersectionEnv:
         if self.cfg.speed_noise > 0:
             tag = [0x401CE, STREAM_TAGS.get(scenario.stream, 0), scenario.seed, scenario.index]
             self._noise = np.random.default_rng(np.random.SeedSequence(tag))
-        self.schedule(scenario)
+        self.schedule(scenario, hold=drive)
         self._init_state(len(scenario.vehicles))
         self.step_count = -1
         if self.pending:
             self._admit()
 
-    def schedule(self, scenario: Scenario) -> None:
-        """Add the scenario's vehicles to the simulation, each at its entry step from now."""
+    def schedule(self, scenario: Scenario, hold: bool = False) -> None:
+        """Add the scenario's vehicles to the simulation, each at its entry step from now; with `hold`
+        (commanded vehicles) those that may have to wait behind a human driver are let in later."""
         self.scenario = scenario
         # Ids depend on the slot alone: SUMO breaks some ties by vehicle id, so results must not see history.
         self.ids = [f"{self._prefix}v{i:02d}" for i in range(len(scenario.vehicles))]
@@ -172,13 +187,35 @@ class IntersectionEnv:
         self.entry_steps = [round(v.entry_time_s / self.cfg.dt_s) for v in scenario.vehicles]
         self.pending: list[int] = []
         """Vehicles not yet let in (continuous flow), in order."""
+        self.held: list[int] = []
+        """Vehicles let in by `_let_in_held` rather than at their scenario time, in order."""
+        self.due_step = list(self.entry_steps)
+        """The step each vehicle's delay counts from: its scenario time, or in continuous flow its entry."""
         if self.cfg.max_in_area:
             self.pending = list(range(len(scenario.vehicles)))[::-1]  # popped from the end
             self.admitted_step = [1 << 62] * len(scenario.vehicles)
+            self.due_step = None
             return
-        start = self.session.step_index
-        for vid, v, route, k in zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps):
-            self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps, self._sigma(v))
+        self.admitted_step = [0] * len(scenario.vehicles)
+        if hold and self.cfg.hold_behind_humans:
+            self.held = self._may_wait(scenario)
+        held, start = set(self.held), self.session.step_index
+        for i, (vid, v, route, k) in enumerate(zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps)):
+            if i not in held:
+                self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps, self._sigma(v))
+
+    @staticmethod
+    def _may_wait(scenario: Scenario) -> list[int]:
+        """Per arm, from the first commanded vehicle with a human driver before it on the arm, it and every
+        vehicle after it: one of them may have to wait (`hold_behind_humans`), and an arm keeps its order."""
+        out, humans_on, holding = [], set(), set()
+        for i, v in enumerate(scenario.vehicles):  # in entry order
+            if v.origin in holding or (not v.human and v.origin in humans_on):
+                holding.add(v.origin)
+                out.append(i)
+            elif v.human:
+                humans_on.add(v.origin)
+        return out
 
     def _sigma(self, v: VehicleSpec) -> float:
         """Driver imperfection of vehicle v's type: the scenario's for a human driver, else none."""
@@ -206,14 +243,64 @@ class IntersectionEnv:
                                      v.entry_speed_mps, self._sigma(v))
             room -= 1
 
+    def _let_in_held(self) -> None:
+        """Let in each held vehicle that is due and whose arm is clear (`_arm_clear`), in order on its arm;
+        it enters next step."""
+        blocked = set()
+        for i in list(self.held):
+            origin = self.scenario.vehicles[i].origin
+            if origin in blocked:
+                continue
+            blocked.add(origin)  # the vehicles after it on its arm wait at least a step behind it
+            if self.entry_steps[i] > self.step_count + 1 or not self._arm_clear(i):
+                continue
+            self.held.remove(i)
+            self.entry_steps[i] = self.step_count + 1
+            self._next_check_step = min(self._next_check_step, self.step_count + 1)
+            v = self.scenario.vehicles[i]
+            self.session.add_vehicle(self.ids[i], self.vehicle_routes[i].route_id, self.session.step_index,
+                                     v.entry_speed_mps, self._sigma(v))
+
     def _arm_clear(self, i: int) -> bool:
-        """The vehicle let in before i on its arm has entered and moved a car length plus the gap on."""
+        """The vehicle let in before i on its arm has entered and moved a car length plus the gap on, and
+        if i is commanded and enters after a human driver did (`_behind_a_human`), i could stop behind it
+        (`_stops_behind`)."""
         origin = self.scenario.vehicles[i].origin
         need = self.cfg.entry_gate_m
         for j in range(i - 1, -1, -1):
             if self.scenario.vehicles[j].origin == origin and self.admitted_step[j] < 1 << 62:
-                return self.status[j] == LEFT or (self.status[j] == DRIVING and self.route_pos[j] >= need)
+                if self.status[j] != DRIVING:
+                    return self.status[j] == LEFT
+                if self.route_pos[j] < need:
+                    return False
+                return not self._behind_a_human(i) or self._stops_behind(i, j)
         return True
+
+    def _behind_a_human(self, i: int) -> bool:
+        """Commanded i enters its arm after a human driver did (with `hold_behind_humans`): a human may
+        brake to a stop anywhere, so the vehicles between them, and those that follow the human off the arm
+        while a coordinator cannot keep them moving, cannot be counted on to have left i room."""
+        if not (self.drive and self.cfg.hold_behind_humans) or self.human[i]:
+            return False
+        origin = self.scenario.vehicles[i].origin
+        return any(self.human[j] and self.scenario.vehicles[j].origin == origin for j in range(i))
+
+    def _stops_behind(self, i: int, j: int) -> bool:
+        """Whether commanded i, entering now, could stop behind j, the vehicle ahead of it: braking at the
+        acceleration limit from its entry speed (every executed speed at the noise's top bound) it stops a
+        car length and the vehicle type's min gap behind where j stops braking at its hardest (a human
+        driver at the type's emergency decel, a commanded vehicle at the limit, speeds at the noise's low
+        bound), or j's rear is off the arm by then."""
+        c, v = self.cfg, self.cfg.vehicle
+        if self.route_pos[j] - v.length_m >= self.vehicle_routes[j].box_entry_m:
+            return True
+        mine = v.length_m + INSERT_OFFSET_M + _braking_m(self.scenario.vehicles[i].entry_speed_mps,
+                                                         c.accel_limit_mps2, c.dt_s, 1.0 + c.speed_noise)
+        if self.human[j]:
+            theirs = _braking_m(self.speed[j], v.emergency_decel_mps2, c.dt_s, 1.0)
+        else:
+            theirs = _braking_m(self.speed[j], c.accel_limit_mps2, c.dt_s, 1.0 - c.speed_noise)
+        return mine <= self.route_pos[j] + theirs - v.length_m - v.min_gap_m
 
     def _init_state(self, n: int) -> None:
         # Per-vehicle state lives in plain lists: for at most 12 vehicles a step costs far less in
@@ -306,6 +393,8 @@ class IntersectionEnv:
         self._observe()
         if self.pending:
             self._admit()
+        if self.held:
+            self._let_in_held()
         pairs = self._collisions(collisions)
         reward = self._reward(pairs)
         if pairs:
@@ -351,7 +440,7 @@ class IntersectionEnv:
         self.driving.sort()
 
     def _check_insertions(self) -> None:
-        pending = set(self.pending)
+        pending = set(self.pending) | set(self.held)
         waiting = [self.entry_steps[i] for i, st in enumerate(self.status) if st == WAITING and i not in pending]
         self._next_check_step = min(waiting, default=1 << 62)
         for i, st in enumerate(self.status):
@@ -417,10 +506,13 @@ class IntersectionEnv:
 
     # ---- episode summary -----------------------------------------------------------------------
     def delays_s(self) -> np.ndarray:
-        """Per vehicle: time to leave beyond a lone vehicle's from the same entry (NaN if it did not) [s]."""
-        exit_step, depart, free = (np.array(a) for a in (self.exit_step, self.depart_step, self.free_flow))
+        """Per vehicle: time to leave beyond a lone vehicle's from the same entry, counted from its scenario
+        time (a vehicle held at the entry waits on its delay; in continuous flow from its entry) (NaN if it
+        did not) [s]."""
+        start = self.depart_step if self.due_step is None else self.due_step
+        exit_step, start, free = (np.array(a) for a in (self.exit_step, start, self.free_flow))
         done = exit_step >= 0
-        return np.where(done, np.round((exit_step - depart - free) * self.cfg.dt_s, 6), np.nan)
+        return np.where(done, np.round((exit_step - start - free) * self.cfg.dt_s, 6), np.nan)
 
     def close(self) -> None:
         self.session.clear()

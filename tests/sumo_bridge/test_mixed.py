@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from experiments.simulate import SimulateJob, run_chunk
+from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
-from sumo_bridge.types import DRIVING, LEFT
+from sumo_bridge.types import DRIVING, LEFT, WAITING
 
 pytestmark = pytest.mark.sumo
 
@@ -123,3 +124,87 @@ def test_the_delays_of_the_commanded_vehicles_and_of_the_human_drivers_are_repor
     assert both["mean_delay_human_s"] == human["mean_delay_s"] != auto["mean_delay_s"]
     assert both["mean_delay_s"] == pytest.approx((auto["mean_delay_s"] + human["mean_delay_s"]) / 2)
     assert np.isnan(auto["mean_delay_human_s"]) and np.isnan(human["mean_delay_automated_s"])
+
+
+def _first_driving(rec, i: int) -> int:
+    return next(t for t, o in enumerate(rec.observations) if o.status_codes[i] == DRIVING)
+
+
+def _behind_a_slow_human(*more: tuple[float, str, str, bool]) -> Scenario:
+    """A human driver entering north at 2 m/s, a commanded vehicle due 2 s behind it at 10 m/s, and `more`."""
+    slow = VehicleSpec(0.0, "N", "S", 2.0, human=True)
+    return Scenario("four_way", (slow, VehicleSpec(2.0, "N", "S", 10.0),
+                                 *(VehicleSpec(t, o, d, 10.0, human=h) for t, o, d, h in more)))
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_commanded_vehicle_due_right_behind_a_human_driver_waits_until_it_could_stop_behind_it(make_env, hold):
+    """Entering at 10 m/s 2 s behind a human who entered at 2 m/s, braking at 1.5 m/s² it could not stop
+    behind the human braking at 4.5: it waits at the entry until it could, and the wait counts in its delay."""
+    env = make_env(hold_behind_humans=hold)
+    rec = run_episode(env, Constant(0.0), _behind_a_slow_human())
+    k = _first_driving(rec, 1)
+    if not hold:
+        assert k == 20
+        return
+    v, dt = env.cfg.vehicle, env.cfg.dt_s
+
+    def braking_m(speed: float, decel: float) -> float:  # step by step, as the simulation brakes
+        out = 0.0
+        while speed > decel * dt - 1e-9:
+            speed -= decel * dt
+            out += speed * dt
+        return out
+
+    mine = v.length_m + 0.1 + braking_m(10.0, 1.5)  # its front at entry plus its braking
+
+    def room(o) -> float:
+        return o.route_pos[0] + braking_m(o.speed[0], v.emergency_decel_mps2) - v.length_m - v.min_gap_m
+
+    before, then = rec.observations[k - 2], rec.observations[k - 1]  # it is let in one step before it appears
+    assert k > 25 and room(before) < mine - 1e-6 and room(then) >= mine - 1e-6
+    delays = env.delays_s()
+    free = run_episode(env, Constant(0.0), _mixed((0.0, "N", "S", False))).metrics["mean_delay_s"]
+    assert delays[1] >= (k - 20) * dt - 1e-9 + free and not rec.metrics["collision"]
+
+
+def test_the_vehicles_after_a_held_one_on_its_arm_wait_behind_it(make_env):
+    env = make_env()
+    rec = run_episode(env, Constant(0.0), _behind_a_slow_human((4.0, "N", "E", True), (4.0, "E", "W", True)))
+    held, behind, other_arm = (_first_driving(rec, i) for i in (1, 2, 3))
+    assert held > 40 and behind > held and other_arm == 40
+    gap_m = rec.observations[behind - 1].route_pos[1]
+    assert gap_m >= env.cfg.entry_gate_m and not rec.metrics["collision"]
+
+
+def test_a_commanded_vehicle_after_a_human_waits_until_it_could_stop_behind_the_commanded_one_ahead(make_env):
+    """Everyone commanded brakes at the limit: vehicle 1, let in behind the slow human, stands 38 m along,
+    where vehicle 2, entering at 10 m/s, could not stop behind it, so vehicle 2 never enters."""
+    env = make_env(max_episode_s=30.0)
+    rec = run_episode(env, Constant(-1.5), _behind_a_slow_human((4.0, "N", "S", False)))
+    last = rec.observations[-1]
+    need_m = 5.1 + 33.3 + 5.0 + 2.5  # vehicle 2's front at entry, its braking from 10 m/s, length, min gap
+    assert last.status_codes == (LEFT, DRIVING, WAITING) and 30.0 < last.route_pos[1] < need_m
+    assert rec.metrics["stuck"] and not rec.metrics["collision"]
+
+
+def test_sumo_rules_let_every_vehicle_enter_on_time_behind_a_human_driver(make_env):
+    from sumo_bridge.controllers import SumoRules
+
+    rec = run_episode(make_env(), SumoRules("sumo-priority", "priority"), _behind_a_slow_human())
+    assert _first_driving(rec, 1) == 20
+
+
+@pytest.mark.parametrize("network, index", [("four_way", 8), ("three_way", 48), ("three_way", 80)])
+def test_random_behind_the_filter_keeps_clear_of_the_vehicle_it_entered_behind_after_a_human(network, index):
+    """Seed 4242, 8 vehicles, half the drivers human (sigma 0.5), noise 0.02. Scenario 8 (4-way): commanded
+    vehicle 7 entered at 10 m/s 2 s behind human 6, who had slowed to 5 m/s behind a queue, and ran into it
+    at 11.3 s whatever the filter did; so into human 6 in scenario 48 (3-way) at 9.8 s. In scenario 80
+    (3-way), held only behind humans, commanded vehicle 7 entered behind commanded vehicle 6, at the back
+    of a queue behind two crawling humans, and ran into it at 15.5 s. Each now waits at the entry until it
+    could stop behind the vehicle ahead."""
+    job = SimulateJob(controller="random+filter", scenarios=index + 1, seed=4242,
+                      env=EnvConfig(network=network, speed_noise=0.02),
+                      scenario=ScenarioConfig(n_vehicles=8, human_share=0.5, human_sigma=0.5))
+    (row, _), = run_chunk(job, [index])
+    assert row["humans"] == 3 and not row["collision"] and not row["stuck"] and row["vehicles_left"] == 8
