@@ -61,6 +61,7 @@ def main() -> None:
     args = p.parse_args()
     runs = parse_runs(p, args.runs)
     fcfg = FilterConfig(check_invariant=args.check_invariant)
+    mix = f" humans={args.human_share} sigma={args.human_sigma}" if args.human_share else ""
     for network in args.networks.split(","):
         env = EnvConfig(network=network, speed_noise=args.noise)
         for n, m in runs:
@@ -69,7 +70,6 @@ def main() -> None:
             job = SimulateJob(controller=args.controller, scenarios=m, seed=args.seed, env=env, scenario=scen,
                               model_path=args.model, filter=fcfg, batch=50)
             ep, _ = simulate(job, workers=args.workers, progress=False)
-            mix = f" humans={args.human_share} sigma={args.human_sigma}" if args.human_share else ""
             label = f"{args.controller} {network} vehicles={n} noise={args.noise}{mix} seed={args.seed}"
             report(f"{label} scenarios={m}", ep, time.perf_counter() - start)
         if args.flow:
@@ -81,7 +81,7 @@ def main() -> None:
                                                       human_sigma=args.human_sigma), model_path=args.model,
                               filter=fcfg, batch=args.flow)
             ep, _ = simulate(job, workers=args.workers, progress=False)
-            label = f"{args.controller} {network} continuous 300 s noise={args.noise} seed={args.seed}"
+            label = f"{args.controller} {network} continuous 300 s noise={args.noise}{mix} seed={args.seed}"
             report(f"{label} runs={args.flow}", ep, time.perf_counter() - start)
 
 
