@@ -191,30 +191,41 @@ class IntersectionEnv:
         """Vehicles let in by `_let_in_held` rather than at their scenario time, in order."""
         self.due_step = list(self.entry_steps)
         """The step each vehicle's delay counts from: its scenario time, or in continuous flow its entry."""
+        self._after_human = self._after_a_human(scenario) if hold and self.cfg.hold_behind_humans \
+            else [False] * len(scenario.vehicles)
+        """Per vehicle: commanded, due on an arm after a human driver (`hold_behind_humans`)."""
         if self.cfg.max_in_area:
             self.pending = list(range(len(scenario.vehicles)))[::-1]  # popped from the end
             self.admitted_step = [1 << 62] * len(scenario.vehicles)
             self.due_step = None
             return
         self.admitted_step = [0] * len(scenario.vehicles)
-        if hold and self.cfg.hold_behind_humans:
-            self.held = self._may_wait(scenario)
+        self.held = self._may_wait(scenario, self._after_human)
         held, start = set(self.held), self.session.step_index
         for i, (vid, v, route, k) in enumerate(zip(self.ids, scenario.vehicles, self.vehicle_routes, self.entry_steps)):
             if i not in held:
                 self.session.add_vehicle(vid, route.route_id, start + k, v.entry_speed_mps, self._sigma(v))
 
     @staticmethod
-    def _may_wait(scenario: Scenario) -> list[int]:
-        """Per arm, from the first commanded vehicle with a human driver before it on the arm, it and every
-        vehicle after it: one of them may have to wait (`hold_behind_humans`), and an arm keeps its order."""
-        out, humans_on, holding = [], set(), set()
-        for i, v in enumerate(scenario.vehicles):  # in entry order
-            if v.origin in holding or (not v.human and v.origin in humans_on):
-                holding.add(v.origin)
-                out.append(i)
-            elif v.human:
+    def _after_a_human(scenario: Scenario) -> list[bool]:
+        """Per vehicle: commanded, with a human driver before it on its arm."""
+        out, humans_on = [], set()
+        for v in scenario.vehicles:  # in entry order
+            out.append(not v.human and v.origin in humans_on)
+            if v.human:
                 humans_on.add(v.origin)
+        return out
+
+    @staticmethod
+    def _may_wait(scenario: Scenario, after_human: list[bool]) -> list[int]:
+        """Per arm, from the first commanded vehicle after a human driver on it, that vehicle and every one
+        after it: one of them may have to wait (`hold_behind_humans`), and an arm keeps its order."""
+        out, holding = [], set()
+        for i, v in enumerate(scenario.vehicles):
+            if after_human[i]:
+                holding.add(v.origin)
+            if v.origin in holding:
+                out.append(i)
         return out
 
     def _sigma(self, v: VehicleSpec) -> float:
@@ -263,7 +274,7 @@ class IntersectionEnv:
 
     def _arm_clear(self, i: int) -> bool:
         """The vehicle let in before i on its arm has entered and moved a car length plus the gap on, and
-        if i is commanded and enters after a human driver did (`_behind_a_human`), i could stop behind it
+        if i is commanded and enters after a human driver did (`_after_human`), i could stop behind it
         (`_stops_behind`)."""
         origin = self.scenario.vehicles[i].origin
         need = self.cfg.entry_gate_m
@@ -273,17 +284,10 @@ class IntersectionEnv:
                     return self.status[j] == LEFT
                 if self.route_pos[j] < need:
                     return False
-                return not self._behind_a_human(i) or self._stops_behind(i, j)
+                # after a human, who may brake to a stop anywhere, neither the vehicles between them nor
+                # those following the human can be counted on to have left i room
+                return not self._after_human[i] or self._stops_behind(i, j)
         return True
-
-    def _behind_a_human(self, i: int) -> bool:
-        """Commanded i enters its arm after a human driver did (with `hold_behind_humans`): a human may
-        brake to a stop anywhere, so the vehicles between them, and those that follow the human off the arm
-        while a coordinator cannot keep them moving, cannot be counted on to have left i room."""
-        if not (self.drive and self.cfg.hold_behind_humans) or self.human[i]:
-            return False
-        origin = self.scenario.vehicles[i].origin
-        return any(self.human[j] and self.scenario.vehicles[j].origin == origin for j in range(i))
 
     def _stops_behind(self, i: int, j: int) -> bool:
         """Whether commanded i, entering now, could stop behind j, the vehicle ahead of it: braking at the
