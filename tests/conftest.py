@@ -9,11 +9,12 @@ _CACHE: dict[tuple, IntersectionEnv] = {}
 
 @pytest.fixture
 def make_env():
-    """An IntersectionEnv on this process's SUMO; libsumo holds one simulation, so only the latest is live."""
+    """An IntersectionEnv on this process's SUMO; libsumo holds one simulation, so only the latest is live
+    (a test that ran `run_chunk` in this process may have loaded another net since: `is_current`)."""
 
     def make(network: str = "four_way", junction_type: str = "priority", **cfg) -> IntersectionEnv:
         key = (network, junction_type, tuple(sorted(cfg.items())))
-        if key not in _CACHE:
+        if key not in _CACHE or not _CACHE[key].session.is_current:
             _CACHE.clear()
             _CACHE[key] = IntersectionEnv(EnvConfig(network=network, **cfg), junction_type)
         return _CACHE[key]
