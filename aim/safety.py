@@ -177,9 +177,10 @@ class Tube:
     `start`, `start` + 1, ... (both run until the slow edge has left the route). `lo_speed[k]` bounds
     the slow edge from step k on: it never moves on faster than full acceleration from that speed."""
 
-    __slots__ = ("start", "hi", "lo", "lo_speed", "end", "offered", "hi_list", "lo_list", "lo_speed_list", "track")
+    __slots__ = ("start", "hi", "lo", "lo_speed", "end", "offered", "hi_list", "lo_list", "lo_speed_list", "track",
+                 "hi_on", "n_lo", "n_speeds")
 
-    def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray,
+    def __init__(self, start: int, hi: np.ndarray, lo: np.ndarray, lo_speed: np.ndarray, route_m: float,
                  offered: bool = False) -> None:
         n = max(len(hi), len(lo))
         self.start = start
@@ -192,6 +193,9 @@ class Tube:
         self.hi_list, self.lo_list = self.hi.tolist(), self.lo.tolist()
         self.lo_speed_list = lo_speed.tolist()
         """The edges as lists, for the per-step checks in plain floats."""
+        self.hi_on = int(self.hi.searchsorted(route_m, side="left"))
+        """Steps from `start` while the fast edge is still on the route (`route_m` long)."""
+        self.n_lo, self.n_speeds = len(self.lo_list), len(self.lo_speed_list)
         self.track: tuple[int, list[float], list[float]] | None = None
         """What it leaves a queue behind it (`Supervisor._lead_track`), once asked."""
 
@@ -835,7 +839,7 @@ class Supervisor:
     def _committed_accel(self, i: int, a_p: float) -> float:
         lim, tube = self._b, self.tubes[i]
         k = self._step + 1 - tube.start
-        if k > len(tube.lo_list):  # its slow edge has left the route and it has not (noise beyond the sigmas)
+        if k > tube.n_lo:  # its slow edge has left the route and it has not (noise beyond the sigmas)
             self._flag(i)
             return lim
         a_hi = self._fast_bound(i, tube, k) if tube.offered else math.inf  # else: full acceleration
@@ -863,31 +867,30 @@ class Supervisor:
     def _fast_bound(self, i: int, tube: Tube, k: int) -> float:
         """The largest acceleration that keeps i behind its fast edge next step (fastest noise); inf once
         the edge has left the route."""
-        obs, hi, dt = self._obs, tube.hi_list, self._dt
-        if k >= len(hi) or hi[k] >= self.route_len[i]:
+        if k >= tube.hi_on:
             return math.inf
-        return ((hi[k] - obs.route_pos[i]) / dt / (1.0 + self._u) - obs.speed[i]) / dt
+        obs, dt = self._obs, self._dt
+        return ((tube.hi_list[k] - obs.route_pos[i]) / dt / (1.0 + self._u) - obs.speed[i]) / dt
 
     def _keeps_tube_quick(self, i: int, a: float, tube: Tube, k: int) -> bool | None:
         """`_keeps_tube` for one acceleration without arrays where a bound settles it (None: it does not).
         Beyond its slack the slow edge moves on no faster than full acceleration from `lo_speed`, so i,
         from a lower speed, falls behind it by at most the difference of the two lags behind v_max."""
-        obs, hi, lo_list = self._obs, tube.hi_list, tube.lo_list
-        u, dt, vmax = self._u, self._dt, self._vmax
+        obs, u, dt, vmax = self._obs, self._u, self._dt, self._vmax
         s, w = obs.route_pos[i], obs.speed[i] + a * dt
-        if k < len(hi) and hi[k] < self.route_len[i]:  # the fast edge, while it is on the route
+        if k < tube.hi_on:  # the fast edge, while it is on the route
             fast = w * (1.0 + u)
-            if s + (vmax if fast > vmax else (0.0 if fast < 0.0 else fast)) * dt > hi[k] + 1e-6:
+            if s + (vmax if fast > vmax else (0.0 if fast < 0.0 else fast)) * dt > tube.hi_list[k] + 1e-6:
                 return False
-        if k >= len(lo_list):
+        if k >= tube.n_lo:
             return True
-        lo0, v1 = lo_list[k], w * (1.0 - u)
+        lo0, v1 = tube.lo_list[k], w * (1.0 - u)
         v1 = vmax if v1 > vmax else (0.0 if v1 < 0.0 else v1)
         s1 = s + v1 * dt
         if s1 < lo0 - 1e-9:
             return False
         speeds = tube.lo_speed_list
-        edge_speed = speeds[k] if k < len(speeds) else speeds[-1]
+        edge_speed = speeds[k] if k < tube.n_speeds else speeds[-1]
         if v1 >= edge_speed - 1e-9:
             return True
         lim = self._b
@@ -923,7 +926,7 @@ class Supervisor:
         dt, vmax, lim = ctx.dt_s, ctx.v_max_mps, ctx.accel_limit_mps2
         v, s = obs.speed[i], obs.route_pos[i]
         fast = s + ((v + a * dt) * (1.0 + u)).clip(0.0, vmax) * dt
-        edge = tube.hi[k] if k < len(tube.hi) and tube.hi[k] < ctx.routes[i].length_m else np.inf  # beyond: gone
+        edge = tube.hi[k] if k < tube.hi_on else np.inf  # beyond: gone
         ok = fast <= edge + 1e-6
         if len(lo) == 0:
             return ok  # the slow edge has left the route
@@ -965,7 +968,7 @@ class Supervisor:
         n = max(len(slow), len(brake))
         lo = np.maximum(padded(slow, n), padded(brake, n))
         lo_speed = np.maximum(padded(slow_speed, n), v)
-        return Tube(step, hi, lo, lo_speed)
+        return Tube(step, hi, lo, lo_speed, route.length_m)
 
     def _slow_edge(self, s: float, v: float, clear_m: float, end_m: float) -> tuple[np.ndarray, np.ndarray]:
         """`slow_edge` from (s, v) to `end_m`; under noise lowered by `_noise_margin` (a position never
@@ -1037,7 +1040,7 @@ class Supervisor:
         pause = int(round(self.cfg.exit_slack_s / self.ctx.dt_s))
         lo = np.concatenate((pos[:c + 1], np.full(pause, pos[c]), pos[c + 1:]))
         lo_speed = np.concatenate((speed[:c + 1], np.full(pause, speed[c]), speed[c + 1:]))
-        return Tube(self._step, pos, lo, lo_speed, offered=True)
+        return Tube(self._step, pos, lo, lo_speed, self.route_len[i], offered=True)
 
     def _take(self, i: int, tube: Tube) -> bool:
         """Reserve `tube` for i if it `_fits`."""
