@@ -100,7 +100,11 @@ class Humans:
         return self._ahead.get(i, [])
 
     def live(self) -> list[int]:
-        return [h for h in self.indices if self.obs.status_codes[h] != LEFT]
+        """The human drivers driving, or still to enter (none once entry has closed, `entry_closed`)."""
+        status = self.obs.status_codes
+        if self.ctx.entry_closed(self.obs.time_s):
+            return [h for h in self.indices if status[h] == DRIVING]
+        return [h for h in self.indices if status[h] != LEFT]
 
     def earliest(self, h: int, xs_m: np.ndarray, automated: Earliest) -> np.ndarray:
         """The earliest step at which human h's front can be at each of `xs_m`: at full acceleration from

@@ -404,7 +404,7 @@ class AimController:
         arm = ctx.routes[i].origin
         behind = [(obs.route_pos[j], obs.speed[j], 0) for j in self._driving
                   if ctx.routes[j].origin == arm and obs.route_pos[j] < obs.route_pos[i]]
-        if not behind:
+        if not behind and not ctx.entry_closed(obs.time_s):
             waiting = [j for j, st in enumerate(obs.status_codes) if st == WAITING and ctx.routes[j].origin == arm]
             if waiting:
                 e = min(waiting, key=lambda j: ctx.scenario.vehicles[j].entry_time_s)

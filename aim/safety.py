@@ -91,6 +91,10 @@ from aim.kinematics import (brake_positions, brake_spread_m, go_positions, go_sp
 from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Observation
 
 FILTER_SUFFIX = "+filter"
+VALIDATED_SPEED_NOISE = 0.03
+"""The largest velocity noise bound at which the filter was validated collision-free (docs/design.md,
+"The safety filter"); beyond it the statistical gap of the guarantee grows fast (collisions in a few
+per cent of `random+filter`'s scenarios at 0.04, a quarter at 0.05), so the command line warns."""
 _OFFER_CHUNK = 8
 """Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
@@ -166,6 +170,14 @@ class FilterConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"filter.{name} must be a finite number >= 0, got {value}")
+
+
+def noise_warning(speed_noise: float) -> str | None:
+    """The warning for a filtered controller run beyond `VALIDATED_SPEED_NOISE`, or None within it."""
+    if speed_noise <= VALIDATED_SPEED_NOISE + 1e-12:
+        return None
+    return (f"the safety filter was validated up to speed noise {VALIDATED_SPEED_NOISE}; at {speed_noise:g} its "
+            f"guarantee no longer holds and filtered controllers may collide (docs/design.md)")
 
 
 class InvariantError(AssertionError):
@@ -324,7 +336,9 @@ class Supervisor:
             a_p = props[i] if i < n_props else 0.0
             v = speed[i]
             a_p = 0.0 if a_p != a_p else (lim if a_p > lim else (-lim if a_p < -lim else a_p))
-            a_p = _carried_out(v, a_p, dt, vmax)
+            w = v + a_p * dt
+            if not 0.0 <= w <= vmax:  # `_carried_out`, inline: this runs for every vehicle every step
+                a_p = ((vmax if w > 0 else 0.0) - v) / dt
             a = self._committed_accel(i, a_p) if tubes[i] is not None else self._free_accel(i, a_p, leaders)
             if a != a_p:
                 a = _carried_out(v, a, dt, vmax)
@@ -631,7 +645,7 @@ class Supervisor:
         (front first) behind the vehicle ahead of them (committed or human; none if none), and the entrants,
         in the order they enter (in continuous flow only the next: the env lets the others in behind it)."""
         self._queue_of: dict[int, Queue] = {}
-        if WAITING not in obs.status_codes:
+        if WAITING not in obs.status_codes or self.ctx.entry_closed(obs.time_s):
             return
         waiting: dict[str, list[int]] = {}
         for j, st in enumerate(obs.status_codes):

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import pandas as pd
 
-from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE
+from aim.safety import noise_warning
+from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE, Dataset
 from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
 from experiments.generate import generate
 from experiments.process import BACKENDS
 from experiments.outputs import output_folder
-from experiments.registry import BASELINES, LEARNED, known_names, make_controller, traits
+from experiments.registry import BASELINES, LEARNED, known_names, make_controller, split_filter, traits
 from experiments.simulate import SimulateJob, default_workers, simulate, simulate_to, worker_pool, write_csv_atomic
 from experiments.tables import SUMMARY_COLUMNS, format_table, summary_table
 from networks import NETWORKS
@@ -104,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     _workers(gen)
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr = sub.add_parser("train", help="train the Decision Transformer (or with --bc behaviour cloning) of an "
-                                      "experiment file")
+                                      "experiment file, on evaluate.model_share collision episodes per AIM "
+                                      "episode: the model `intersect run` puts in model/")
     tr.add_argument("--config", type=Path, required=True, help="experiment YAML file")
     tr.add_argument("--dataset", type=Path, default=None, help="dataset folder (default: the config's)")
     tr.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<experiment name>)")
@@ -138,6 +140,11 @@ def pool_for(args: argparse.Namespace, configured: str = "local", needed: bool =
     backend = args.backend or configured
     workers = workers_for(args.workers, backend)
     return worker_pool(workers, backend) if needed else nullcontext()
+
+
+def _warn(message: str | None) -> None:
+    if message:
+        print(f"intersect: warning: {message}", file=sys.stderr)
 
 
 def workers_for(requested: int | None, backend: str = "local") -> int | None:
@@ -185,6 +192,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.net_file is not None and not Path(args.net_file).is_file():
         raise ConfigError(f"net file not found: {args.net_file}")
     job = _job(args, args.network, args.controller, args.trajectories, args.net_file, args.model)
+    if split_filter(args.controller)[1]:
+        _warn(noise_warning(args.speed_noise))
     with output_folder(args.out) as out, pool_for(args) as pool:
         written = simulate_to(job, out, progress=not args.no_progress, pool=pool)
     print(format_table(summary_table(pd.read_csv(written, usecols=list(SUMMARY_COLUMNS)))))
@@ -233,22 +242,27 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     cfg = load_experiment(args.config)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
+    # the collision episodes of evaluate.model_share, as `intersect run` trains its model/ on
+    n_aim = Dataset(data, verify=False).manifest["episodes"][EXPERT_SOURCE]
+    collision_episodes = int(round(cfg.evaluate.model_share * n_aim))
     start = time.perf_counter()
     rollouts = not args.bc and bool(cfg.selection.scenarios or cfg.dagger.rounds)  # what workers are for here
     with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out, \
             pool_for(args, cfg.backend, needed=rollouts) as pool:
         if args.bc:  # as `intersect run` trains it: no selection, no DAgger
             info = train(cfg.bc, cfg.train, data, out, {"bc": asdict(cfg.bc), "train": asdict(cfg.train)},
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, collision_episodes=collision_episodes)
         else:
             info = train_with_dagger(cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, data, out,
                                      {"model": asdict(cfg.model), "train": asdict(cfg.train)},
-                                     progress=not args.no_progress, selection=cfg.selection, pool=pool)
+                                     progress=not args.no_progress, collision_episodes=collision_episodes,
+                                     selection=cfg.selection, pool=pool)
     rounds = f" and {info['dagger_rounds_done']} DAgger rounds" if info.get("dagger_rounds_done") else ""
     where = out / "checkpoint"
     if "selected_iteration" in info:
         where, rounds = out / "selected", f" (chosen: iteration {info['selected_iteration']})"
-    print(f"model in {where} after {info['iterations_done']} iterations{rounds}; "
+    print(f"model in {where} after {info['iterations_done']} iterations{rounds}, trained on {n_aim} AIM + "
+          f"{collision_episodes} collision episodes (evaluate.model_share {cfg.evaluate.model_share}); "
           f"this run took {time.perf_counter() - start:.1f} s; loss curve {out / 'loss.png'}")
 
 
@@ -281,6 +295,9 @@ def cmd_run(args: argparse.Namespace) -> None:
 
     cfg = load_experiment(args.config)  # validate before anything is made
     check_runnable(cfg)
+    named = (*cfg.evaluate.baselines, *cfg.evaluate.dt_controllers)
+    if "III" in cfg.evaluate.tables and any(split_filter(c)[1] for c in named):
+        _warn(noise_warning(cfg.evaluate.speed_noise))
     backend = args.backend or cfg.backend
     with output_folder(args.out if args.out is not None else Path("results") / cfg.name) as out:
         run_experiment(args.config, out, workers_for(args.workers, backend), progress=not args.quiet, backend=backend)

@@ -349,7 +349,8 @@ class IntersectionEnv:
         c = self.cfg
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
                               c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
-                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise, c.entry_gate_m)
+                              c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise, c.entry_gate_m,
+                              c.admit_until_s if c.max_in_area > 0 else 0.0)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:

@@ -112,6 +112,13 @@ class EpisodeContext:
     entry_gate_m: float = 0.0
     """Continuous flow: a vehicle enters an arm only once the one let in before it is beyond this route
     position [m]."""
+    admit_until_s: float = 0.0
+    """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
+
+    def entry_closed(self, time_s: float) -> bool:
+        """Whether the vehicles still waiting at `time_s` will never enter: past `admit_until_s`, with a
+        step to spare. Whoever plans room for them, or keeps out of their way, can stop doing so."""
+        return self.admit_until_s > 0 and time_s > self.admit_until_s + self.dt_s
 
 
 class Controller(Protocol):

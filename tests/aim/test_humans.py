@@ -12,7 +12,7 @@ from experiments.simulate import SimulateJob, run_chunk, simulate
 from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import run_episode
 from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
-from sumo_bridge.types import DRIVING, Observation
+from sumo_bridge.types import DRIVING, WAITING, Observation
 
 
 def test_earliest_steps_follow_full_acceleration_up_to_v_max():
@@ -139,3 +139,27 @@ def test_the_humans_a_grant_releases_must_keep_their_spacing_to_the_committed_ve
     assert check(2, following, lambda j: (leaving, leaving) if j == 0 else None, sup.spacing_m)
     assert check(2, following, lambda j: None, sup.spacing_m)
     assert check(2, sup._earliest({}), lambda j: (standing, standing) if j == 0 else None, sup.spacing_m)
+
+
+@pytest.mark.sumo
+def test_a_vehicle_kept_out_of_the_way_of_a_human_still_to_enter_goes_once_entry_has_closed(make_env):
+    # continuous flow under noise: commanded N->E at its line, a human S->E due to enter at full speed, whose
+    # earliest arrival in the box leaves the commanded tube no room; past `admit_until_s` it never enters
+    env = make_env("four_way", speed_noise=0.03, max_in_area=5, admit_until_s=100.0)
+    env.scenario = Scenario("four_way", (VehicleSpec(0.0, "N", "E", 10.0),
+                                         VehicleSpec(1.0, "S", "E", 13.89, human=True)))
+    env.vehicle_routes = (env.routes["N_to_E"], env.routes["S_to_E"])
+    ctx = env.context
+    assert ctx.continuous and ctx.admit_until_s == 100.0
+    line = ctx.routes[0].box_entry_m - FilterConfig().stop_margin_m
+    granted = []
+    for time_s in (100.0, 100.3):
+        assert ctx.entry_closed(time_s) == (time_s > 100.0 + ctx.dt_s)
+        sup = Supervisor()
+        sup.reset(ctx)
+        obs = Observation(time_s, (0.0,) * 2, (0.0,) * 2, (0.0, 0.0), (0.0,) * 2, ((0.0, 0.0),) * 2, (line, 0.0),
+                          (DRIVING, WAITING), human=(False, True))
+        out = sup.correct(obs, np.array([1.5, 0.0]))
+        granted.append(sup.tubes[0] is not None)
+        assert out[0] == (1.5 if granted[-1] else 0.0)
+    assert granted == [False, True]

@@ -108,3 +108,18 @@ def test_the_command_line_and_its_workers_start_without_torch():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("controller, noise, warned", [("random+filter", "0.05", True),
+                                                      ("random+filter", "0.03", False), ("random", "0.05", False)])
+def test_a_filtered_controller_beyond_the_validated_noise_is_warned_of_and_runs(tmp_path, capsys, controller, noise,
+                                                                               warned):
+    code = cli.main(["simulate", "--controller", controller, "--speed-noise", noise, "--scenarios", "2",
+                     "--workers", "1", "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 0 and len(pd.read_csv(tmp_path / "out" / "episodes.csv")) == 2
+    if warned:
+        assert err == [f"intersect: warning: the safety filter was validated up to speed noise 0.03; at {noise} its "
+                       f"guarantee no longer holds and filtered controllers may collide (docs/design.md)"]
+    else:
+        assert err == []

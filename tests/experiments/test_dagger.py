@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from safetensors.torch import load_file
 
-from dt.dataset import EPISODE_DTYPE, FORMAT_VERSION, SOURCES, Dataset, ShardData, write_json_atomic, write_shard
+from dt.dataset import (EPISODE_DTYPE, EXPERT_SOURCE, FORMAT_VERSION, SOURCES, Dataset, ShardData, write_json_atomic,
+                        write_shard)
 from experiments.config import load_experiment
 from experiments.dagger import DaggerConfig
 from experiments.generate import generate
@@ -129,10 +130,12 @@ def test_dagger_rounds_through_the_cli_and_an_interrupted_run_ends_the_same(tmp_
     part = tmp_path / "part"
     args = (cfg.model, cfg.train, cfg.dagger, cfg.env, cfg.scenario, cfg.aim, tmp_path / "data", part,
             {"model": asdict(cfg.model), "train": asdict(cfg.train)})
+    n_aim = Dataset(tmp_path / "data").manifest["episodes"][EXPERT_SOURCE]
+    share = {"collision_episodes": int(round(cfg.evaluate.model_share * n_aim))}  # as `intersect train` uses
     with pytest.raises(Stop):
-        train_with_dagger(*args, workers=1, progress=False, say=stop_in_round_two)
+        train_with_dagger(*args, workers=1, progress=False, say=stop_in_round_two, **share)
     assert json.loads((part / "checkpoint" / "model.json").read_text())["dagger_rounds_done"] == 1
-    train_with_dagger(*args, workers=1, progress=False, say=lambda text: None)
+    train_with_dagger(*args, workers=1, progress=False, say=lambda text: None, **share)
     a, b = load_file(full / "checkpoint" / "model.safetensors"), load_file(part / "checkpoint" / "model.safetensors")
     assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
     changed = tmp_path / "changed.yaml"

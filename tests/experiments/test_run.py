@@ -231,6 +231,18 @@ def test_the_model_of_a_run_drives_simulate(quick_run, tmp_path):
     assert len(pd.read_csv(tmp_path / "sim" / "episodes.csv")) == 2
 
 
+def test_intersect_train_makes_the_model_of_the_run(quick_run, tmp_path):
+    config, out, _ = quick_run
+    done = intersect_here("train", "--config", str(config), "--dataset", str(out / "dataset"), "--out",
+                          str(tmp_path / "run"), "--workers", "1", "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert "collision episodes (evaluate.model_share 0.1)" in done.stdout
+    ours = sorted((tmp_path / "run").rglob("*.safetensors"))
+    theirs = sorted(p for p in (out / "model").rglob("*.safetensors") if "bc" not in p.relative_to(out / "model").parts)
+    assert ours and [p.relative_to(tmp_path / "run") for p in ours] == [p.relative_to(out / "model") for p in theirs]
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(ours, theirs))
+
+
 @pytest.mark.slow
 def test_the_fcd_files_replay_the_episode_in_sumo(quick_run, tmp_path):
     _, out, _ = quick_run
