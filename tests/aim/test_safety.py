@@ -300,6 +300,17 @@ def test_the_room_a_vehicle_can_make_for_an_entrant_is_judged_short_of_its_line(
     assert end_s + sup._stop_far(end_v) <= line + 1e-6 and end_s > s + 30 * DT * 6.0
 
 
+def test_a_queue_makes_room_for_entrants_only_while_they_can_still_enter(world):
+    # continuous flow with entry closing at 100 s: a free vehicle at the back of the north arm, one more
+    # due behind it; once no vehicle can enter any more the filter keeps no room for it
+    sup, ctx = world([("N", "S"), ("N", "E")], entry_times_s=(0.0, 0.5))
+    ctx = replace(ctx, continuous=True, admit_until_s=100.0)
+    sup.reset(ctx)
+    for time_s, queued in ((100.0, True), (100.3, False)):
+        sup.correct(observe(time_s, [40.0, 0.0], [10.0, 0.0], (DRIVING, WAITING)), np.array([1.5, 0.0]))
+        assert (0 in sup._queue_of) == queued, time_s
+
+
 @pytest.mark.parametrize("entry_s, admitted", [(0.5, False), (8.0, True)])
 def test_a_queue_witness_that_already_leaves_the_last_entrant_room_stops_early_with_the_same_answer(
         world, monkeypatch, entry_s, admitted):
