@@ -109,9 +109,9 @@ class FilterConfig:
     """Once a committed vehicle has cleared the box's tiles it may fall this far behind its slow edge [s]:
     freedom on the exit lane that costs no reserved tile time, only spacing to those that follow it."""
     commit_min_accel_mps2: float = 1.5
-    """A committed vehicle keeps ahead of accelerating at this from where it committed until its rear
-    has cleared the box, then of holding that speed: the inner controller's freedom once committed,
-    paid for in reserved time (the slow edge of the tube)."""
+    """A committed vehicle keeps ahead of accelerating at this (at most the env's acceleration limit)
+    from where it committed until its rear has cleared the box, then of holding that speed: the inner
+    controller's freedom once committed, paid for in reserved time (the slow edge of the tube)."""
     stop_margin_m: float = 0.5
     """A free vehicle stops this far before its entry line [m]."""
     follow_gap_m: float = 1.0
@@ -989,7 +989,8 @@ class Supervisor:
         goes back) and built far enough that the lowered edge, too, leaves the route: a tube that ended
         short of it would let the vehicle drive on unreserved while others take its lane."""
         ctx, u, c = self.ctx, self.ctx.speed_noise, self.cfg
-        dt, pause, a = ctx.dt_s, int(round(c.exit_slack_s / ctx.dt_s)), c.commit_min_accel_mps2
+        dt, pause = ctx.dt_s, int(round(c.exit_slack_s / ctx.dt_s))
+        a = min(c.commit_min_accel_mps2, ctx.accel_limit_mps2)  # no faster than the fast edge
         pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m, pause)
         if u <= 0:
             return pos, speed

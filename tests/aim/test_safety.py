@@ -300,6 +300,20 @@ def test_the_room_a_vehicle_can_make_for_an_entrant_is_judged_short_of_its_line(
     assert end_s + sup._stop_far(end_v) <= line + 1e-6 and end_s > s + 30 * DT * 6.0
 
 
+@pytest.mark.parametrize("limit_mps2", [1.0, 1.5, 3.0])
+def test_a_tube_slow_edge_never_outruns_its_fast_edge_whatever_the_acceleration_limit(world, limit_mps2):
+    # the slow edge accelerates at filter.commit_min_accel_mps2 (1.5), but never beyond what the env lets a
+    # vehicle do: with a limit of 1.0 it would outrun the fast edge and the tube's cells run backwards
+    sup, ctx = world([("N", "S")])
+    sup.reset(replace(ctx, accel_limit_mps2=limit_mps2))
+    sup._step, sup._obs = 0, observe(0.0, [60.0], [4.0])
+    tube = sup._accelerating_tube(0)
+    on = tube.hi_on  # while the fast edge is on the route
+    assert on > 10 and (tube.lo[:on] <= tube.hi[:on] + 1e-9).all()
+    steps, tiles = sup._cells(0, tube)[0]  # the tiles it crosses, each from its entry to its exit
+    assert len(steps) == len(tiles) > 0 and steps.min() >= 0
+
+
 def test_a_queue_makes_room_for_entrants_only_while_they_can_still_enter(world):
     # continuous flow with entry closing at 100 s: a free vehicle at the back of the north arm, one more
     # due behind it; once no vehicle can enter any more the filter keeps no room for it
