@@ -192,6 +192,8 @@ class ExperimentConfig:
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")
+        if self.scenario.human_share > 0 or "VI" in self.evaluate.tables and any(self.evaluate.human_shares):
+            self._check_human_bounds()
         if self.scenario.human_share > 0:  # the experts then drive beside human drivers
             experts = {"dataset.expert": self.dataset.expert, **({"dagger.expert": self.dagger.expert}
                                                                  if self.dagger.rounds else {})}
@@ -199,6 +201,18 @@ class ExperimentConfig:
                 if not traits(name).human_drivers:
                     raise ConfigError(f"{key} '{name}' plans for commanded vehicles alone: it cannot drive "
                                       f"with scenario.human_share {self.scenario.human_share}")
+
+
+    def _check_human_bounds(self) -> None:
+        """AIM and the filter keep out of the way of human drivers within their assumed bounds, so those
+        must cover the drivers' vehicle type: its accel and its emergency decel."""
+        v = self.env.vehicle
+        for key, section in (("aim", self.aim), ("filter", self.filter)):
+            if section.human_accel_mps2 < v.accel_mps2 or section.human_decel_mps2 < v.emergency_decel_mps2:
+                raise ConfigError(f"{key}.human_accel_mps2 and {key}.human_decel_mps2 ({section.human_accel_mps2}, "
+                                  f"{section.human_decel_mps2}) must be at least the human drivers' "
+                                  f"env.vehicle.accel_mps2 and emergency_decel_mps2 ({v.accel_mps2}, "
+                                  f"{v.emergency_decel_mps2}): the coordinators plan for human drivers within them")
 
 
 _SCALARS: dict[str, tuple[type, ...]] = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}

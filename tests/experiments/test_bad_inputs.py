@@ -124,6 +124,9 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
     "an expert that commands every vehicle": (_yaml("scenario:\n  human_share: 0.3\ndagger:\n  rounds: 1\n"),
                                               "dagger.expert 'aim-replan' plans for commanded vehicles alone"),
     "table VI sigma negative": (_yaml("evaluate:\n  human_sigma: -0.1\n"), "human_sigma must be in [0, 1]"),
+    "human drivers beyond the bounds planned for": (_yaml("env:\n  vehicle:\n    emergency_decel_mps2: 9.0\n"),
+                                                    "aim.human_accel_mps2 and aim.human_decel_mps2 (1.5, 4.5) must be "
+                                                    "at least the human drivers'"),
     "optimal with human drivers": (_simulate("--controller", "optimal", "--human-share", "0.5"),
                                    "controller 'optimal' cannot run with human drivers"),
     "ensemble weight inf": (_simulate("--controller", "aim", "--ensemble-age-weight", "inf"),
