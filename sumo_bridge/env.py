@@ -56,6 +56,13 @@ class EnvConfig:
     entry_gap_m: float = 5.0
     admit_until_s: float = 0.0
     """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
+    hold_in_flow: bool = True
+    """Continuous flow, commanded vehicles: one whose turn has come on its arm enters only once it could
+    stop behind the vehicle ahead of it (`IntersectionEnv._stops_behind`), as if it had slowed upstream
+    for the queue. A coordinator can keep an arm's queue short enough only while the box takes vehicles
+    from it; an arm filled to its entry (more vehicles let into the area than it can queue, under noise)
+    would otherwise take the next at its entry speed into the back of the queue. The wait counts in its
+    delay. Under SUMO's own rules every vehicle enters as the gate lets it."""
     hold_behind_humans: bool = True
     """Mixed traffic, commanded vehicles: one due to enter an arm that a human driver entered before it
     waits at the entry until it could stop behind the vehicle ahead of it (`IntersectionEnv._stops_behind`),
@@ -194,6 +201,11 @@ class IntersectionEnv:
         self._after_human = self._after_a_human(scenario) if hold and self.cfg.hold_behind_humans \
             else [False] * len(scenario.vehicles)
         """Per vehicle: commanded, due on an arm after a human driver (`hold_behind_humans`)."""
+        in_flow = hold and self.cfg.hold_in_flow and self.cfg.max_in_area > 0
+        self._stops_first = [after or (in_flow and not v.human)
+                             for after, v in zip(self._after_human, scenario.vehicles)]
+        """Per vehicle: let in only once it could stop behind the vehicle ahead (`hold_in_flow`,
+        `hold_behind_humans`)."""
         if self.cfg.max_in_area:
             self.pending = list(range(len(scenario.vehicles)))[::-1]  # popped from the end
             self.admitted_step = [1 << 62] * len(scenario.vehicles)
@@ -274,8 +286,8 @@ class IntersectionEnv:
 
     def _arm_clear(self, i: int) -> bool:
         """The vehicle let in before i on its arm has entered and moved a car length plus the gap on, and
-        if i is commanded and enters after a human driver did (`_after_human`), i could stop behind it
-        (`_stops_behind`)."""
+        if i is commanded and enters in continuous flow or after a human driver did (`_stops_first`), i
+        could stop behind it (`_stops_behind`)."""
         origin = self.scenario.vehicles[i].origin
         need = self.cfg.entry_gate_m
         for j in range(i - 1, -1, -1):
@@ -286,7 +298,7 @@ class IntersectionEnv:
                     return False
                 # after a human, who may brake to a stop anywhere, neither the vehicles between them nor
                 # those following the human can be counted on to have left i room
-                return not self._after_human[i] or self._stops_behind(i, j)
+                return not self._stops_first[i] or self._stops_behind(i, j)
         return True
 
     def _stops_behind(self, i: int, j: int) -> bool:

@@ -130,3 +130,31 @@ def test_an_async_vector_env_runs_two_intersections_side_by_side():
         assert np.isfinite(reward).all() and obs.shape == (2, 5, 7)
     finally:
         envs.close()
+
+
+class _BrakeToAStop:
+    """Every vehicle brakes at the limit from its entry on, so an arm's queue ends near its entry."""
+
+    name, drives, junction_type = "brake-to-a-stop", True, "priority"
+
+    def reset(self, context):
+        pass
+
+    def act(self, obs):
+        return np.full(len(obs.status_codes), -1.5)
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_in_continuous_flow_a_vehicle_enters_only_once_it_could_stop_behind_the_one_ahead(make_env, hold):
+    # three vehicles due on the east arm 1 s apart, each braked to a stop as soon as it enters: once the gate
+    # lets the next one in at 10 m/s it has 5 m to the rear of one that is slowing to a stop
+    env = make_env(max_in_area=5, admit_until_s=30.0, max_episode_s=40.0, end_on_collision=False, hold_in_flow=hold)
+    scenario = Scenario("four_way", tuple(VehicleSpec(1.0 * k, "E", "W", 10.0) for k in range(3)))
+    rec = run_episode(env, _BrakeToAStop(), scenario)
+    if not hold:
+        assert rec.metrics["collision"]
+        return
+    assert not rec.metrics["collision_sumo"] and not rec.metrics["collision_geometric"]
+    # the first stops 33 m in, where the next, entering at 10 m/s, could not stop behind it: it waits
+    assert rec.metrics["vehicles_entered"] == 1 and rec.metrics["stuck"]
+    assert rec.observations[-1].route_pos[0] < env.cfg.entry_gate_m + 40.0
