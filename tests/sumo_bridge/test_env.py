@@ -11,6 +11,7 @@ from sumo_bridge.episode import run_episode
 from sumo_bridge.gym_env import IntersectionGymEnv
 from sumo_bridge.scenarios import Scenario, VehicleSpec
 from sumo_bridge.types import DRIVING
+from tests.aim.test_safety import AlwaysBrake
 
 pytestmark = pytest.mark.sumo
 
@@ -132,25 +133,13 @@ def test_an_async_vector_env_runs_two_intersections_side_by_side():
         envs.close()
 
 
-class _BrakeToAStop:
-    """Every vehicle brakes at the limit from its entry on, so an arm's queue ends near its entry."""
-
-    name, drives, junction_type = "brake-to-a-stop", True, "priority"
-
-    def reset(self, context):
-        pass
-
-    def act(self, obs):
-        return np.full(len(obs.status_codes), -1.5)
-
-
 @pytest.mark.parametrize("hold", [True, False])
 def test_in_continuous_flow_a_vehicle_enters_only_once_it_could_stop_behind_the_one_ahead(make_env, hold):
     # three vehicles due on the east arm 1 s apart, each braked to a stop as soon as it enters: once the gate
     # lets the next one in at 10 m/s it has 5 m to the rear of one that is slowing to a stop
     env = make_env(max_in_area=5, admit_until_s=30.0, max_episode_s=40.0, end_on_collision=False, hold_in_flow=hold)
     scenario = Scenario("four_way", tuple(VehicleSpec(1.0 * k, "E", "W", 10.0) for k in range(3)))
-    rec = run_episode(env, _BrakeToAStop(), scenario)
+    rec = run_episode(env, AlwaysBrake(), scenario)  # an arm's queue then ends near its entry
     if not hold:
         assert rec.metrics["collision"]
         return
