@@ -207,7 +207,8 @@ class ExperimentConfig:
         """AIM and the filter keep out of the way of human drivers within their assumed bounds, so those
         must cover the drivers' vehicle type: its accel and its emergency decel."""
         v = self.env.vehicle
-        for key, section in (("aim", self.aim), ("filter", self.filter)):
+        planners = [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
+        for key, section in [(k, sec) for k, sec in planners if hasattr(sec, "human_accel_mps2")]:
             if section.human_accel_mps2 < v.accel_mps2 or section.human_decel_mps2 < v.emergency_decel_mps2:
                 raise ConfigError(f"{key}.human_accel_mps2 and {key}.human_decel_mps2 ({section.human_accel_mps2}, "
                                   f"{section.human_decel_mps2}) must be at least the human drivers' "
