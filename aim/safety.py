@@ -92,9 +92,9 @@ from sumo_bridge.types import DRIVING, WAITING, Controller, EpisodeContext, Obse
 
 FILTER_SUFFIX = "+filter"
 VALIDATED_SPEED_NOISE = 0.03
-"""The largest velocity noise bound at which the filter was validated collision-free (docs/design.md,
-"The safety filter"); beyond it the statistical gap of the guarantee grows fast (collisions in a few
-per cent of `random+filter`'s scenarios at 0.04, a quarter at 0.05), so the command line warns."""
+"""The largest velocity noise bound at which the filter was validated collision-free; beyond it the
+statistical gap of its guarantee grows fast (docs/design.md, "The safety filter"), so the command
+line warns."""
 _OFFER_CHUNK = 8
 """Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
@@ -336,9 +336,7 @@ class Supervisor:
             a_p = props[i] if i < n_props else 0.0
             v = speed[i]
             a_p = 0.0 if a_p != a_p else (lim if a_p > lim else (-lim if a_p < -lim else a_p))
-            w = v + a_p * dt
-            if not 0.0 <= w <= vmax:  # `_carried_out`, inline: this runs for every vehicle every step
-                a_p = ((vmax if w > 0 else 0.0) - v) / dt
+            a_p = _carried_out(v, a_p, dt, vmax)
             a = self._committed_accel(i, a_p) if tubes[i] is not None else self._free_accel(i, a_p, leaders)
             if a != a_p:
                 a = _carried_out(v, a, dt, vmax)

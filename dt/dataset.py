@@ -174,6 +174,13 @@ def _read(name: str, stored: np.ndarray) -> np.ndarray:
     return np.array(stored, dtype=np.float32) if name in HALF_ARRAYS else np.array(stored)
 
 
+def share_of(path: Path | str, collision_share: float) -> tuple[int, int]:
+    """The AIM episodes of the finished dataset at `path`, and the collision episodes a model trained with
+    `collision_share` uses: that share of the AIM episodes, the first ones of the dataset."""
+    n_aim = Dataset(path, verify=False).manifest["episodes"][EXPERT_SOURCE]
+    return n_aim, int(round(collision_share * n_aim))
+
+
 class Dataset:
     """Read-only view of a finished dataset; arrays are memory-mapped, nothing is loaded up front."""
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 
 from aim.safety import noise_warning
-from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE, Dataset
+from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE, share_of
 from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
 from experiments.generate import generate
 from experiments.process import BACKENDS
@@ -159,8 +159,8 @@ def workers_for(requested: int | None, backend: str = "local") -> int | None:
     if requested is None:
         return cores
     if requested > cores:
-        print(f"intersect: warning: --workers {requested} is more than the {cores} cores here; the extra "
-              f"SUMO processes only compete for them", file=sys.stderr)
+        _warn(f"--workers {requested} is more than the {cores} cores here; the extra SUMO processes only "
+              f"compete for them")
     return requested
 
 
@@ -242,9 +242,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     cfg = load_experiment(args.config)
     data = args.dataset if args.dataset is not None else Path(cfg.dataset.out_dir)
-    # the collision episodes of evaluate.model_share, as `intersect run` trains its model/ on
-    n_aim = Dataset(data, verify=False).manifest["episodes"][EXPERT_SOURCE]
-    collision_episodes = int(round(cfg.evaluate.model_share * n_aim))
+    n_aim, collision_episodes = share_of(data, cfg.evaluate.model_share)  # as `intersect run`'s model/
     start = time.perf_counter()
     rollouts = not args.bc and bool(cfg.selection.scenarios or cfg.dagger.rounds)  # what workers are for here
     with output_folder(args.out if args.out is not None else Path("runs") / cfg.name) as out, \

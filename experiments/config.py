@@ -192,7 +192,7 @@ class ExperimentConfig:
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")
-        if self.scenario.human_share > 0 or "VI" in self.evaluate.tables and any(self.evaluate.human_shares):
+        if self.scenario.human_share > 0 or ("VI" in self.evaluate.tables and any(self.evaluate.human_shares)):
             self._check_human_bounds()
         if self.scenario.human_share > 0:  # the experts then drive beside human drivers
             experts = {"dataset.expert": self.dataset.expert, **({"dagger.expert": self.dagger.expert}
@@ -202,13 +202,14 @@ class ExperimentConfig:
                     raise ConfigError(f"{key} '{name}' plans for commanded vehicles alone: it cannot drive "
                                       f"with scenario.human_share {self.scenario.human_share}")
 
-
     def _check_human_bounds(self) -> None:
-        """AIM and the filter keep out of the way of human drivers within their assumed bounds, so those
-        must cover the drivers' vehicle type: its accel and its emergency decel."""
+        """AIM and the filter keep out of the way of human drivers within their assumed bounds (the sections
+        with `human_accel_mps2`), so those must cover the drivers' vehicle type: its accel and emergency decel."""
         v = self.env.vehicle
-        planners = [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
-        for key, section in [(k, sec) for k, sec in planners if hasattr(sec, "human_accel_mps2")]:
+        for key in (f.name for f in dataclasses.fields(self)):
+            section = getattr(self, key)
+            if not hasattr(section, "human_accel_mps2"):
+                continue
             if section.human_accel_mps2 < v.accel_mps2 or section.human_decel_mps2 < v.emergency_decel_mps2:
                 raise ConfigError(f"{key}.human_accel_mps2 and {key}.human_decel_mps2 ({section.human_accel_mps2}, "
                                   f"{section.human_decel_mps2}) must be at least the human drivers' "

@@ -33,7 +33,7 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from dt.dataset import EXPERT_SOURCE, write_json_atomic
+from dt.dataset import share_of, write_json_atomic
 from dt.config import BC_KIND, DT_KIND
 from experiments import report
 from experiments.config import ExperimentConfig, check_runnable, load_experiment, resolved
@@ -142,7 +142,6 @@ class Runner:
         """The model of `kind` for collision share `share`: the Decision Transformer (with its selection
         or DAgger rounds), or behaviour cloning on the same data and budget (the same windows, batch
         size, steps and seed of `train:`, its last iteration kept)."""
-        from dt.dataset import Dataset
         from dt.train import train
         from experiments.dagger import train_with_dagger
 
@@ -152,8 +151,7 @@ class Runner:
         if self._done(stage, key, folder / "checkpoint" / "model.json"):
             return folder
         self._start(stage, key, folder)
-        n_aim = Dataset(dataset, verify=False).manifest["episodes"][EXPERT_SOURCE]
-        collision_episodes = int(round(share * n_aim))
+        n_aim, collision_episodes = share_of(dataset, share)
         folder.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         if kind == BC_KIND:

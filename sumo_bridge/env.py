@@ -296,8 +296,8 @@ class IntersectionEnv:
                     return self.status[j] == LEFT
                 if self.route_pos[j] < need:
                     return False
-                # after a human, who may brake to a stop anywhere, neither the vehicles between them nor
-                # those following the human can be counted on to have left i room
+                # in continuous flow, or after a human who may brake to a stop anywhere, no coordinator can
+                # be counted on to have left i room at the entry
                 return not self._stops_first[i] or self._stops_behind(i, j)
         return True
 
