@@ -95,6 +95,11 @@ VALIDATED_SPEED_NOISE = 0.03
 """The largest velocity noise bound at which the filter was validated collision-free; beyond it the
 statistical gap of its guarantee grows fast (docs/design.md, "The safety filter"), so the command
 line warns."""
+VALIDATED_ENTRY_SPEED_MPS = 10.0
+VALIDATED_HEADWAY_S = 2.0
+"""Under velocity noise the filter was validated with vehicles entering at up to this speed, at least
+this far apart on an arm (the scenarios' defaults): a faster entrant starts closer to being unable to
+stop before its line by the noise margins, a closer one closer to the vehicle ahead."""
 _OFFER_CHUNK = 8
 """Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
@@ -172,12 +177,21 @@ class FilterConfig:
                 raise ConfigError(f"filter.{name} must be a finite number >= 0, got {value}")
 
 
-def noise_warning(speed_noise: float) -> str | None:
-    """The warning for a filtered controller run beyond `VALIDATED_SPEED_NOISE`, or None within it."""
-    if speed_noise <= VALIDATED_SPEED_NOISE + 1e-12:
-        return None
-    return (f"the safety filter was validated up to speed noise {VALIDATED_SPEED_NOISE}; at {speed_noise:g} its "
-            f"guarantee no longer holds and filtered controllers may collide (docs/design.md)")
+def envelope_warning(speed_noise: float, entry_speed_mps: float, min_headway_s: float | None) -> str | None:
+    """The warning for a filtered controller run outside the settings it was validated in, or None within
+    them: noise beyond `VALIDATED_SPEED_NOISE`, or, under noise, entries faster or (single interactions:
+    `min_headway_s` not None) closer than the validated ones."""
+    if speed_noise > VALIDATED_SPEED_NOISE + 1e-12:
+        return (f"the safety filter was validated up to speed noise {VALIDATED_SPEED_NOISE}; at {speed_noise:g} "
+                f"its guarantee no longer holds and filtered controllers may collide (docs/design.md)")
+    outside = [f"entry_speed_mps {entry_speed_mps:g}"] if entry_speed_mps > VALIDATED_ENTRY_SPEED_MPS + 1e-12 else []
+    if min_headway_s is not None and min_headway_s < VALIDATED_HEADWAY_S - 1e-12:
+        outside.append(f"min_headway_s {min_headway_s:g}")
+    if speed_noise > 0 and outside:
+        return (f"under speed noise the safety filter was validated with entries at up to "
+                f"{VALIDATED_ENTRY_SPEED_MPS:g} m/s, at least {VALIDATED_HEADWAY_S:g} s apart on an arm; with "
+                f"{' and '.join(outside)} filtered controllers may collide (docs/design.md)")
+    return None
 
 
 class InvariantError(AssertionError):

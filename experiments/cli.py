@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from aim.safety import noise_warning
+from aim.safety import envelope_warning
 from dt.dataset import COLLISION_SOURCE, EXPERT_SOURCE, share_of
 from experiments.config import ExperimentConfig, check_runnable, episode_counts, load_experiment
 from experiments.generate import generate
@@ -147,6 +147,11 @@ def _warn(message: str | None) -> None:
         print(f"intersect: warning: {message}", file=sys.stderr)
 
 
+def _filter_warning(speed_noise: float, scenario: ScenarioConfig) -> str | None:
+    """`envelope_warning` for a run of these scenarios (continuous flow has no headway: its gate spaces entries)."""
+    return envelope_warning(speed_noise, scenario.entry_speed_mps, None if scenario.flow_s > 0 else scenario.min_headway_s)
+
+
 def workers_for(requested: int | None, backend: str = "local") -> int | None:
     """The worker processes of a command: on this machine all cores by default; more than the cores is
     allowed (each pool starts only as many as it has work for) but said, since each runs a SUMO of its
@@ -193,7 +198,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         raise ConfigError(f"net file not found: {args.net_file}")
     job = _job(args, args.network, args.controller, args.trajectories, args.net_file, args.model)
     if split_filter(args.controller)[1]:
-        _warn(noise_warning(args.speed_noise))
+        _warn(_filter_warning(job.env.speed_noise, job.scenario))
     with output_folder(args.out) as out, pool_for(args) as pool:
         written = simulate_to(job, out, progress=not args.no_progress, pool=pool)
     print(format_table(summary_table(pd.read_csv(written, usecols=list(SUMMARY_COLUMNS)))))
@@ -294,8 +299,8 @@ def cmd_run(args: argparse.Namespace) -> None:
     cfg = load_experiment(args.config)  # validate before anything is made
     check_runnable(cfg)
     named = (*cfg.evaluate.baselines, *cfg.evaluate.dt_controllers)
-    if "III" in cfg.evaluate.tables and any(split_filter(c)[1] for c in named):
-        _warn(noise_warning(cfg.evaluate.speed_noise))
+    if "III" in cfg.evaluate.tables and any(split_filter(c)[1] for c in named):  # the tables' one noisy setting
+        _warn(_filter_warning(cfg.evaluate.speed_noise, cfg.scenario))
     backend = args.backend or cfg.backend
     with output_folder(args.out if args.out is not None else Path("results") / cfg.name) as out:
         run_experiment(args.config, out, workers_for(args.workers, backend), progress=not args.quiet, backend=backend)

@@ -26,7 +26,7 @@ from experiments.simulate import MAX_SCENARIOS
 from experiments.tables import TABLES, needed_settings, needs_every_share
 from networks import NETWORKS
 from dt.config import DT_KIND, BCConfig, DTConfig, TrainConfig
-from sumo_bridge.env import EnvConfig
+from sumo_bridge.env import EnvConfig, check_scenario
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig
 
@@ -192,6 +192,7 @@ class ExperimentConfig:
         if abs(self.scenario.time_step_s - self.env.dt_s) > 1e-12:
             raise ConfigError(f"scenario.time_step_s ({self.scenario.time_step_s}) must equal env.dt_s "
                               f"({self.env.dt_s})")
+        check_scenario(self.env, self.scenario)
         if self.scenario.human_share > 0 or ("VI" in self.evaluate.tables and any(self.evaluate.human_shares)):
             self._check_human_bounds()
         if self.scenario.human_share > 0:  # the experts then drive beside human drivers

@@ -22,7 +22,7 @@ from aim.safety import FilterConfig
 from experiments.process import BACKENDS, WorkerPool, in_order, process_pool, settle_heap
 from experiments.registry import make_batch_policy, make_controller, traits
 from sumo_bridge.batch import TiledEnvs, run_batched
-from sumo_bridge.env import EnvConfig, IntersectionEnv
+from sumo_bridge.env import EnvConfig, IntersectionEnv, check_scenario
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
@@ -87,6 +87,7 @@ class SimulateJob:
             raise ConfigError(f"ensemble_age_weight must be a number, got {self.ensemble_age_weight}")
         if self.batch < 1 or self.torch_threads < 1:
             raise ConfigError(f"batch and torch_threads must be >= 1, got {self.batch}, {self.torch_threads}")
+        check_scenario(self.env, self.scenario)
 
 
 _ENVS: dict[tuple, IntersectionEnv | TiledEnvs] = {}

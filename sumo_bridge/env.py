@@ -16,7 +16,7 @@ from sumo_bridge.errors import ConfigError, InsertionError
 from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, copy_offset_m, copy_prefix, net_file
 from sumo_bridge.routes import RoutePath, load_routes, route_id
-from sumo_bridge.scenarios import HUMAN_TAG, STREAM_TAGS, Scenario, VehicleSpec, check_network
+from sumo_bridge.scenarios import HUMAN_TAG, STREAM_TAGS, Scenario, ScenarioConfig, VehicleSpec, check_network
 from sumo_bridge.session import INSERT_OFFSET_M, StepEvents, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
 
@@ -89,6 +89,37 @@ class EnvConfig:
             raise ConfigError(f"need 0 <= v_min_mps < v_max_mps, got {self.v_min_mps}, {self.v_max_mps}")
         if self.accel_limit_mps2 <= 0:
             raise ConfigError(f"accel_limit_mps2 must be > 0, got {self.accel_limit_mps2}")
+
+
+ENTRY_CLEARANCE_M = 1.0
+"""Single interactions: the least gap [m] a vehicle entering an arm can have to the one that entered it
+`min_headway_s` before, when that one has accelerated at the limit since (the coordinators' default
+follow gap)."""
+
+
+def check_scenario(cfg: EnvConfig, scenario: ScenarioConfig) -> None:
+    """Refuse scenarios this env cannot run as drawn: vehicles that enter faster than the speed limit, or
+    that enter an arm so soon after the one before that even its fastest start leaves them no room
+    behind it (they would collide however they are driven)."""
+    v0 = scenario.entry_speed_mps
+    if v0 > cfg.v_max_mps + 1e-9:
+        raise ConfigError(f"scenario.entry_speed_mps ({v0}) must be at most env.v_max_mps ({cfg.v_max_mps})")
+    if scenario.flow_s > 0 or scenario.n_vehicles < 2:
+        return  # continuous flow lets a vehicle in only behind room (`EnvConfig.entry_gate_m`)
+    steps = int(round(math.ceil(scenario.min_headway_s / scenario.time_step_s - 1e-9) * scenario.time_step_s / cfg.dt_s))
+    covered, need = _fastest_start_m(v0, steps, cfg), cfg.vehicle.length_m + ENTRY_CLEARANCE_M
+    if covered < need - 1e-9:
+        least = next(n for n in range(steps, 100_000) if _fastest_start_m(v0, n, cfg) >= need - 1e-9) * cfg.dt_s
+        raise ConfigError(f"scenario.min_headway_s ({scenario.min_headway_s}) is too short for entry_speed_mps "
+                          f"{v0}: by the next entry on its arm a vehicle covers at most {covered:.2f} m, less than "
+                          f"a car length and {ENTRY_CLEARANCE_M} m ({need:.2f} m): no room to keep the two apart; "
+                          f"use at least {least:.2f} s")
+
+
+def _fastest_start_m(v0_mps: float, steps: int, cfg: EnvConfig) -> float:
+    """Distance covered in `steps` steps accelerating at the limit from `v0_mps` up to v_max [m]."""
+    a, dt, vmax = cfg.accel_limit_mps2, cfg.dt_s, cfg.v_max_mps
+    return sum(min(v0_mps + k * a * dt, vmax) * dt for k in range(1, steps + 1))
 
 
 class StepResult(NamedTuple):  # a NamedTuple: built every step, and cheaper than a frozen dataclass

@@ -10,7 +10,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from sumo_bridge.errors import SumoStartError
+from sumo_bridge.errors import InsertionError, SumoStartError
 from sumo_bridge.sumo_home import binary, export_sumo_home
 
 export_sumo_home()
@@ -161,8 +161,11 @@ class SumoSession:
         if human_sigma > 0:
             self._human_type(human_sigma)
             vtype = HUMAN_TYPE
-        libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart=repr(depart_step * self.dt_s),
-                            departLane="first", departPos="base", departSpeed=repr(float(speed_mps)))
+        try:
+            libsumo.vehicle.add(vehicle_id, route_id, typeID=vtype, depart=repr(depart_step * self.dt_s),
+                                departLane="first", departPos="base", departSpeed=repr(float(speed_mps)))
+        except libsumo.TraCIException as exc:  # e.g. an entry speed above the lane's limit on a user's net
+            raise InsertionError(f"SUMO refused vehicle {vehicle_id} on route {route_id}: {exc}") from None
 
     def _human_type(self, sigma: float) -> None:
         if self._human_sigma == sigma:

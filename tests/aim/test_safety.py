@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from aim.safety import (FilterConfig, SafetyFilter, Supervisor, _max_speed_stopping_within, _pieces_answer,
-                        brake_spread_m, go_spread_m, next_speed, slow_edge, stop_distance_m)
+                        brake_spread_m, envelope_warning, go_spread_m, next_speed, slow_edge, stop_distance_m)
 from experiments.registry import make_controller
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
@@ -507,3 +507,15 @@ def test_random_is_the_same_run_for_the_same_scenario():
     a = run_filtered("random", 3)
     b = run_filtered("random", 3)
     assert a.equals(b)
+
+
+@pytest.mark.parametrize("noise, entry_mps, headway_s, warned", [
+    (0.02, 10.0, 2.0, None), (0.0, 13.89, 0.6, None), (0.02, 10.0, None, None),
+    (0.04, 10.0, 2.0, "validated up to speed noise 0.03; at 0.04"),
+    (0.02, 12.0, 2.0, "2 s apart on an arm; with entry_speed_mps 12 filtered"),
+    (0.02, 10.0, 1.0, "with min_headway_s 1 filtered controllers may collide"),
+    (0.02, 12.0, None, "entry_speed_mps 12"),  # continuous flow: no headway
+])
+def test_runs_outside_the_validated_settings_are_warned_of(noise, entry_mps, headway_s, warned):
+    got = envelope_warning(noise, entry_mps, headway_s)
+    assert got is None if warned is None else warned in got

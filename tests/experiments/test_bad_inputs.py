@@ -127,6 +127,11 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
     "human drivers beyond the bounds planned for": (_yaml("env:\n  vehicle:\n    emergency_decel_mps2: 9.0\n"),
                                                     "aim.human_accel_mps2 and aim.human_decel_mps2 (1.5, 4.5) must be "
                                                     "at least the human drivers'"),
+    "entry faster than the limit": (_yaml("scenario:\n  entry_speed_mps: 20.0\n"),
+                                    "scenario.entry_speed_mps (20.0) must be at most env.v_max_mps (13.89)"),
+    "entries on one arm too close": (_yaml("scenario:\n  min_headway_s: 0.5\n"),
+                                     "scenario.min_headway_s (0.5) is too short for entry_speed_mps 10.0"),
+    "standing entries too close": (_yaml("scenario:\n  entry_speed_mps: 0.0\n"), "use at least 2.80 s"),
     "optimal with human drivers": (_simulate("--controller", "optimal", "--human-share", "0.5"),
                                    "controller 'optimal' cannot run with human drivers"),
     "ensemble weight inf": (_simulate("--controller", "aim", "--ensemble-age-weight", "inf"),

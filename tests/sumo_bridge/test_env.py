@@ -6,10 +6,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sumo_bridge.controllers import Uncoordinated
-from sumo_bridge.env import EnvConfig
+from sumo_bridge.env import EnvConfig, check_scenario
 from sumo_bridge.episode import run_episode
 from sumo_bridge.gym_env import IntersectionGymEnv
-from sumo_bridge.scenarios import Scenario, VehicleSpec
+from sumo_bridge.errors import ConfigError
+from sumo_bridge.scenarios import Scenario, ScenarioConfig, VehicleSpec
 from sumo_bridge.types import DRIVING
 from tests.aim.test_safety import AlwaysBrake
 
@@ -147,3 +148,21 @@ def test_in_continuous_flow_a_vehicle_enters_only_once_it_could_stop_behind_the_
     # the first stops 33 m in, where the next, entering at 10 m/s, could not stop behind it: it waits
     assert rec.metrics["vehicles_entered"] == 1 and rec.metrics["stuck"]
     assert rec.observations[-1].route_pos[0] < env.cfg.entry_gate_m + 40.0
+
+
+@pytest.mark.parametrize("scenario, refused", [
+    (ScenarioConfig(), None),
+    (ScenarioConfig(min_headway_s=0.6), None),  # 6.27 m by the next entry: a car length and the clearance
+    (ScenarioConfig(min_headway_s=0.5), "too short for entry_speed_mps 10.0: .* at most 5.23 m.* at least 0.60 s"),
+    (ScenarioConfig(entry_speed_mps=0.0, min_headway_s=3.0), None),
+    (ScenarioConfig(entry_speed_mps=0.0), "at least 2.80 s"),
+    (ScenarioConfig(entry_speed_mps=13.89, min_headway_s=0.0, n_vehicles=1), None),  # no arm to share
+    (ScenarioConfig(min_headway_s=0.0, flow_s=60.0), None),  # continuous flow's gate makes the room
+    (ScenarioConfig(entry_speed_mps=14.0), r"entry_speed_mps \(14.0\) must be at most env.v_max_mps \(13.89\)"),
+])
+def test_scenarios_whose_entries_leave_no_room_are_refused(scenario, refused):
+    if refused is None:
+        check_scenario(EnvConfig(), scenario)
+    else:
+        with pytest.raises(ConfigError, match=refused):
+            check_scenario(EnvConfig(), scenario)
