@@ -100,6 +100,9 @@ VALIDATED_HEADWAY_S = 2.0
 """Under velocity noise the filter was validated with vehicles entering at up to this speed, at least
 this far apart on an arm (the scenarios' defaults): a faster entrant starts closer to being unable to
 stop before its line by the noise margins, a closer one closer to the vehicle ahead."""
+_MARGIN_REACH_M = 40.0
+"""How far beyond the route's end the filter first builds a slow edge under noise [m]: more than the
+noise margin's cap in all but the rarest tubes (`_noise_margin`), so the edge is rarely built twice."""
 _OFFER_CHUNK = 8
 """Slow profiles built per numpy call while a refused vehicle looks for its earliest free one."""
 
@@ -1003,9 +1006,11 @@ class Supervisor:
         ctx, u, c = self.ctx, self.ctx.speed_noise, self.cfg
         dt, pause = ctx.dt_s, int(round(c.exit_slack_s / ctx.dt_s))
         a = min(c.commit_min_accel_mps2, ctx.accel_limit_mps2)  # no faster than the fast edge
-        pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m, pause)
         if u <= 0:
-            return pos, speed
+            return slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m, pause)
+        # Built beyond end_m by a typical margin's cap, so that one build mostly suffices; the edge's
+        # values do not depend on how far it is built, and it is cut at end_m.
+        pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m + _MARGIN_REACH_M, pause)
         margin, cap = self._noise_margin(pos, speed, clear_m)
         if pos[-1] - margin[-1] < end_m:
             pos, speed = slow_edge(s, v, a, dt, ctx.v_max_mps, u, clear_m, end_m + cap + 1.0, pause)
