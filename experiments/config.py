@@ -195,9 +195,13 @@ class ExperimentConfig:
         check_scenario(self.env, self.scenario)
         if self.scenario.human_share > 0 or ("VI" in self.evaluate.tables and any(self.evaluate.human_shares)):
             self._check_human_bounds()
+        experts = {"dataset.expert": self.dataset.expert, **({"dagger.expert": self.dagger.expert}
+                                                             if self.dagger.rounds else {})}
+        for key, name in experts.items():
+            if self.scenario.n_vehicles > traits(name).max_vehicles:
+                raise ConfigError(f"{key} '{name}' drives at most {traits(name).max_vehicles} vehicles, got "
+                                  f"scenario.n_vehicles {self.scenario.n_vehicles}")
         if self.scenario.human_share > 0:  # the experts then drive beside human drivers
-            experts = {"dataset.expert": self.dataset.expert, **({"dagger.expert": self.dagger.expert}
-                                                                 if self.dagger.rounds else {})}
             for key, name in experts.items():
                 if not traits(name).human_drivers:
                     raise ConfigError(f"{key} '{name}' plans for commanded vehicles alone: it cannot drive "

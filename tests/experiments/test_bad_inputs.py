@@ -132,6 +132,9 @@ CASES: dict[str, tuple[Callable[[Path, Path], list[str]], str]] = {
     "entries on one arm too close": (_yaml("scenario:\n  min_headway_s: 0.5\n"),
                                      "scenario.min_headway_s (0.5) is too short for entry_speed_mps 10.0"),
     "standing entries too close": (_yaml("scenario:\n  entry_speed_mps: 0.0\n"), "use at least 2.80 s"),
+    "an expert beyond its vehicles": (_yaml("dataset:\n  expert: optimal\n  episodes: 4\nscenario:\n  n_vehicles: 10\nmodel:\n"
+                                            "  n_slots: 10\nbc:\n  n_slots: 10\n"),
+                                      "dataset.expert 'optimal' drives at most 8 vehicles, got scenario.n_vehicles 10"),
     "optimal with human drivers": (_simulate("--controller", "optimal", "--human-share", "0.5"),
                                    "controller 'optimal' cannot run with human drivers"),
     "ensemble weight inf": (_simulate("--controller", "aim", "--ensemble-age-weight", "inf"),
