@@ -637,7 +637,10 @@ class Supervisor:
             first, last = self._least_ends(j)
             next_max = (first - self.spacing_m - self._obs.route_pos[i]) / self._dt
             u = self._u
-            by_next = -math.inf if next_max < 0 else (next_max / (1.0 + u) - self._obs.speed[i]) / self._dt
+            if next_max < -1e-9 / self._dt:  # `_behind_one`'s tolerance: a vehicle stopped a spacing behind is kept
+                by_next = -math.inf
+            else:
+                by_next = (max(next_max, 0.0) / (1.0 + u) - self._obs.speed[i]) / self._dt
             by_stop = self._stop_bound(i, last - self.spacing_m)
             if u > 0 and not self.human[j]:  # or by the pair's spread (`_pair_clear`)
                 pair_last, sigma_m = self._pair_front(self._obs.route_pos[j], self._obs.speed[j])
@@ -757,16 +760,22 @@ class Supervisor:
         one ahead (`_queue_step`), every entrant can, at its entry, stop a spacing behind where the last of
         them can stop (`_admits`), and then queues behind it. The first entrant of continuous flow, or one the
         env holds past its scenario time (`EnvConfig.hold_behind_humans`), enters once the last vehicle has
-        passed the entry gate; one that never could just waits. The witness ends
-        as soon as the last entrant would be admitted: from then on the queue only moves away from it."""
+        passed the entry gate; one that never could just waits. Without noise one the env holds until it
+        has room (`EpisodeContext.held_on_entry`, by a test at least as strict as `_admits`) needs none kept,
+        nor do those after it. The witness ends as soon as the last entrant would be admitted: from then on
+        the queue only moves away from it."""
         ctx, u = self.ctx, self._u
         s = [x[0] for x in states]
         nominal = [x[1] / (1.0 - u) for x in states]
         lines, pending = list(lines), list(entrants)
+        held = ctx.held_on_entry or (False,) * len(self.entry_steps)
+        by_env = u <= 0 and ctx.hold_gap_m >= self.cfg.follow_gap_m
         for _ in range(100_000):
             if not pending:
                 return True
             e = pending[0]
+            if held[e] and by_env:
+                return True
             if s and len(pending) == 1 and self._admits(s, nominal, e, lead, t):
                 return True  # braking from here the queue already leaves the last room; going on only adds to it
             gated = ctx.continuous or self._step > self.entry_steps[e]  # the env holds it until the arm is clear

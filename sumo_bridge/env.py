@@ -181,6 +181,7 @@ class IntersectionEnv:
         self.routes: dict[str, RoutePath] = load_routes(path, cfg.network, self._prefix)
         for r in self.routes.values():
             self.session.add_route(r.route_id, r.edges)
+        self._after_human: list[bool] = []
 
     # ---- episode start -------------------------------------------------------------------------
     def reset(self, scenario: Scenario, drive: bool = True) -> Observation:
@@ -393,7 +394,8 @@ class IntersectionEnv:
         return EpisodeContext(self.scenario, self.vehicle_routes, tuple(self.routes.values()), c.dt_s, c.v_max_mps,
                               c.accel_limit_mps2, c.vehicle.length_m, c.vehicle.width_m,
                               c.vehicle.length_m + INSERT_OFFSET_M, c.max_in_area > 0, c.speed_noise, c.entry_gate_m,
-                              c.admit_until_s if c.max_in_area > 0 else 0.0)
+                              c.admit_until_s if c.max_in_area > 0 else 0.0, tuple(self._after_human),
+                              c.vehicle.min_gap_m)
 
     # ---- one step --------------------------------------------------------------------------------
     def step(self, accel_mps2: np.ndarray | None = None) -> StepResult:

@@ -114,6 +114,11 @@ class EpisodeContext:
     position [m]."""
     admit_until_s: float = 0.0
     """Continuous flow: vehicles not let in by this time never enter (0: no limit) [s]."""
+    held_on_entry: tuple[bool, ...] = ()
+    """Per vehicle: the env lets it in, however late, only once it could stop a car length and
+    `hold_gap_m` behind the vehicle ahead braking at its hardest (`EnvConfig.hold_behind_humans`: a
+    commanded vehicle due on an arm after a human driver); empty: none is."""
+    hold_gap_m: float = 0.0
 
     def entry_closed(self, time_s: float) -> bool:
         """Whether the vehicles still waiting at `time_s` will never enter: past `admit_until_s`, with a

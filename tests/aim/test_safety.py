@@ -238,6 +238,28 @@ def test_a_free_follower_stays_behind_a_leader_that_brakes(world):
     assert accel[1] < 1.5
 
 
+def test_a_vehicle_stopped_a_spacing_behind_a_stopped_leader_is_not_counted_infeasible(world):
+    sup, ctx = world([("E", "S"), ("E", "W")])
+    blocked(sup)
+    line = ctx.routes[0].box_entry_m - sup.cfg.stop_margin_m
+    behind = float(np.nextafter(line - sup.spacing_m, np.inf))  # a spacing behind, up to rounding, as a run stops
+    for _ in range(3):
+        accel = sup.correct(observe(10.0, [line, behind], [0.0, 0.04]), np.array([0.0, 0.0]))
+    assert sup.stats.infeasible == 0 and next_speed(0.04, accel[1], DT, ctx.v_max_mps, 0.0) == 0.0
+
+
+def test_no_room_is_kept_for_an_entrant_the_env_holds_until_it_has_room(world):
+    """Behind a human driver the env lets a commanded entrant in only once it could stop behind the vehicle
+    ahead (`hold_behind_humans`): the vehicle ahead need not brake less for it; under noise it still must."""
+    for noise, kept in ((0.0, False), (0.02, True)):
+        sup, ctx = world([("N", "S"), ("N", "E")], noise=noise, entry_times_s=(0.0, 1.0))
+        sup.reset(replace(ctx, held_on_entry=(False, True), hold_gap_m=2.5))
+        blocked(sup)
+        obs = observe(0.0, [ctx.entry_pos_m + 15.0, 0.0], [6.0, 0.0], (DRIVING, WAITING))
+        accel = sup.correct(obs, np.array([-1.5, 0.0]))[0]
+        assert (accel > -1.5) == kept
+
+
 def test_a_vehicle_braking_ahead_of_an_entrant_is_raised_just_enough_to_leave_it_room(world):
     # vehicle 0 15 m past the entry at 6 m/s, braking; vehicle 1 enters its arm behind it at 10 m/s in 1 s
     sup, ctx = world([("N", "S"), ("N", "E")], entry_times_s=(0.0, 1.0))
