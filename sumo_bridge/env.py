@@ -15,7 +15,7 @@ import numpy as np
 from sumo_bridge.errors import ConfigError, InsertionError
 from sumo_bridge.geometry import candidate_pairs, rectangles_overlap
 from sumo_bridge.netbuild import JUNCTION_TYPES, copy_offset_m, copy_prefix, net_file
-from sumo_bridge.routes import RoutePath, load_routes, route_id
+from sumo_bridge.routes import RoutePath, check_arms, load_routes, route_id
 from sumo_bridge.scenarios import HUMAN_TAG, STREAM_TAGS, Scenario, ScenarioConfig, VehicleSpec, check_network
 from sumo_bridge.session import INSERT_OFFSET_M, StepEvents, SumoSession, VehicleType
 from sumo_bridge.types import DRIVING, LEFT, WAITING, EpisodeContext, Observation
@@ -177,6 +177,8 @@ class IntersectionEnv:
         self._prefix = copy_prefix(copy, copies)
         self._origin = copy_offset_m(copy, copies)
         path = net_file(cfg.network, junction_type, copies=copies) if net_path is None else Path(net_path)
+        if net_path is not None:
+            check_arms(path, cfg.network)
         self.session = SumoSession(path, cfg.dt_s, cfg.vehicle) if session is None else session
         self.routes: dict[str, RoutePath] = load_routes(path, cfg.network, self._prefix)
         for r in self.routes.values():

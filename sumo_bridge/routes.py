@@ -111,6 +111,21 @@ def _read_net(path: str, mtime_ns: int, size: int):
     return sumolib.net.readNet(path, withInternal=True)
 
 
+def check_arms(net_path: Path, network: str) -> None:
+    """A user's net must have the network's arms, no more and no fewer (incoming edges `A_in`): run as
+    another network, its rows would carry that network's name."""
+    arms = set(NETWORKS[network].arms)
+    try:
+        st = Path(net_path).stat()
+        net = _read_net(str(Path(net_path).resolve()), st.st_mtime_ns, st.st_size)
+        found = {e.getID()[:-3] for e in net.getEdges() if e.getID().endswith("_in")}
+    except Exception:  # unreadable: SUMO's own start says why, in one line
+        return
+    if found != arms:
+        raise NetworkError(f"net file {net_path} has arms {', '.join(sorted(found)) or 'none'}; network {network} has "
+                           f"{', '.join(sorted(arms))}: pass the network the net was built for")
+
+
 def load_routes(net_path: Path, network: str, prefix: str = "") -> dict[str, RoutePath]:
     """Every route (origin arm to a different destination arm) of a built net, by route id without the
     prefix; `prefix` picks one copy of a tiled net (its routes' ids and edges carry it)."""

@@ -7,6 +7,7 @@ import pytest
 
 from experiments import cli
 from experiments.simulate import EPISODE_COLUMNS, TRAJECTORY_COLUMNS
+from sumo_bridge.netbuild import net_file
 from tests.cli import intersect
 
 pytestmark = pytest.mark.sumo
@@ -64,6 +65,8 @@ ERROR_CASES = {
     "too many vehicles": (["--vehicles", "13"], "vehicles must be between 1 and 12"),
     "missing net file": (["--net-file", "/nonexistent/four_way.net.xml"], "net file not found"),
     "sumo cannot start": (["--net-file", _bad_net], "SUMO could not start"),
+    "a net of another network": (["--net-file", lambda tmp: str(net_file("four_way")), "--network", "three_way"],
+                                 "has arms E, N, S, W; network three_way has E, S, W"),
     "unwritable out dir": (["--out", _file_in_the_way], "cannot create output folder"),
     "bad option value": (["--scenarios", "many"], "invalid int value"),
     "internal stream": (["--stream", "rollout"], "unknown scenario stream 'rollout' (known: test, train, validation)"),
