@@ -316,6 +316,9 @@ class Supervisor:
         self.origins = [r.origin for r in ctx.routes]
         self.lines = [r.box_entry_m - c.stop_margin_m for r in ctx.routes]
         self.entry_speeds = [v.entry_speed_mps for v in ctx.scenario.vehicles]
+        by_env = ctx.speed_noise <= 0 and ctx.hold_gap_m >= c.follow_gap_m
+        self.room_by_env = [by_env and held for held in ctx.held_on_entry or (False,) * n]
+        """Per vehicle: the env, not its queue, keeps it room to enter (`_lets_in`)."""
         """Per vehicle, for the per-step checks in plain floats."""
         self.humans = Humans(ctx, self.cover, self.buffer_steps, grid.n_tiles, c.human_accel_mps2, c.human_decel_mps2)
         """The human drivers: never corrected, kept out of the way of (`_clear_of_humans`)."""
@@ -768,13 +771,11 @@ class Supervisor:
         s = [x[0] for x in states]
         nominal = [x[1] / (1.0 - u) for x in states]
         lines, pending = list(lines), list(entrants)
-        held = ctx.held_on_entry or (False,) * len(self.entry_steps)
-        by_env = u <= 0 and ctx.hold_gap_m >= self.cfg.follow_gap_m
         for _ in range(100_000):
             if not pending:
                 return True
             e = pending[0]
-            if held[e] and by_env:
+            if self.room_by_env[e]:
                 return True
             if s and len(pending) == 1 and self._admits(s, nominal, e, lead, t):
                 return True  # braking from here the queue already leaves the last room; going on only adds to it

@@ -107,19 +107,25 @@ def check_scenario(cfg: EnvConfig, scenario: ScenarioConfig) -> None:
     if scenario.flow_s > 0 or scenario.n_vehicles < 2:
         return  # continuous flow lets a vehicle in only behind room (`EnvConfig.entry_gate_m`)
     steps = int(round(math.ceil(scenario.min_headway_s / scenario.time_step_s - 1e-9) * scenario.time_step_s / cfg.dt_s))
-    covered, need = _fastest_start_m(v0, steps, cfg), cfg.vehicle.length_m + ENTRY_CLEARANCE_M
-    if covered < need - 1e-9:
-        least = next(n for n in range(steps, 100_000) if _fastest_start_m(v0, n, cfg) >= need - 1e-9) * cfg.dt_s
+    need = cfg.vehicle.length_m + ENTRY_CLEARANCE_M
+    covered = _fastest_start_m(v0, need, cfg)
+    if steps < len(covered) - 1:
+        least = (len(covered) - 1) * cfg.dt_s
         raise ConfigError(f"scenario.min_headway_s ({scenario.min_headway_s}) is too short for entry_speed_mps "
-                          f"{v0}: by the next entry on its arm a vehicle covers at most {covered:.2f} m, less than "
-                          f"a car length and {ENTRY_CLEARANCE_M} m ({need:.2f} m): no room to keep the two apart; "
-                          f"use at least {least:.2f} s")
+                          f"{v0}: by the next entry on its arm a vehicle covers at most {covered[steps]:.2f} m, "
+                          f"less than a car length and {ENTRY_CLEARANCE_M} m ({need:.2f} m): no room to keep the "
+                          f"two apart; use at least {least:.2f} s")
 
 
-def _fastest_start_m(v0_mps: float, steps: int, cfg: EnvConfig) -> float:
-    """Distance covered in `steps` steps accelerating at the limit from `v0_mps` up to v_max [m]."""
+def _fastest_start_m(v0_mps: float, need_m: float, cfg: EnvConfig) -> list[float]:
+    """Distance covered after 0, 1, 2, ... steps accelerating at the limit from `v0_mps` up to v_max, until
+    the first step that covers `need_m` [m]."""
     a, dt, vmax = cfg.accel_limit_mps2, cfg.dt_s, cfg.v_max_mps
-    return sum(min(v0_mps + k * a * dt, vmax) * dt for k in range(1, steps + 1))
+    out, v = [0.0], v0_mps
+    while out[-1] < need_m - 1e-9:
+        v = min(v + a * dt, vmax)
+        out.append(out[-1] + v * dt)
+    return out
 
 
 class StepResult(NamedTuple):  # a NamedTuple: built every step, and cheaper than a frozen dataclass

@@ -117,8 +117,10 @@ class EpisodeContext:
     held_on_entry: tuple[bool, ...] = ()
     """Per vehicle: the env lets it in, however late, only once it could stop a car length and
     `hold_gap_m` behind the vehicle ahead braking at its hardest (`EnvConfig.hold_behind_humans`: a
-    commanded vehicle due on an arm after a human driver); empty: none is."""
+    commanded vehicle due on an arm after a human driver; continuous flow's entrants, held by the same test
+    under `hold_in_flow`, are left to the coordinators' own model of its gate); empty: none is."""
     hold_gap_m: float = 0.0
+    """The gap of `held_on_entry`'s test, beyond a car length [m]."""
 
     def entry_closed(self, time_s: float) -> bool:
         """Whether the vehicles still waiting at `time_s` will never enter: past `admit_until_s`, with a
