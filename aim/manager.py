@@ -17,13 +17,14 @@ Human drivers get no plan; a plan is granted only if it keeps out of their way (
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from aim.humans import Earliest, Humans, commanded_earliest
-from aim.schedule import accel_time_s
+from aim.schedule import accel_times_s
 from aim.tiles import RouteCoverage, network_coverage
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.types import DRIVING, WAITING, EpisodeContext, Observation
@@ -142,7 +143,7 @@ def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_fro
     n2 = np.maximum(0, np.ceil((ramp_from_m - pos_m - moved) / (hold_mps * dt_s) - 1e-9)).astype(np.int64)
     ramp_at = n1 + n2
     left_m = np.maximum(0.0, route_length_m - pos_m - moved - n2 * hold_mps * dt_s)
-    ramp_s = np.array([accel_time_s(w, d, accel_mps2, v_max_mps) for w, d in zip(hold_mps.tolist(), left_m.tolist())])
+    ramp_s = accel_times_s(hold_mps, left_m, accel_mps2, v_max_mps)
     n = int((ramp_at + np.ceil(ramp_s / dt_s)).max()) + 3
     k = np.arange(1, n + 1)[None, :]
     v = np.where(k <= ramp_at[:, None], speed_mps + sign[:, None] * np.minimum(k * step, change[:, None]),
@@ -155,10 +156,19 @@ def slow_profiles(pos_m: float, speed_mps: float, hold_mps: np.ndarray, ramp_fro
 def offer_grid(v_max_mps: float, speed_step_mps: float,
                arrival_fractions: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     """The hold speed and arrival speed of each slow profile an offer may choose: every hold speed of the
-    grid (`speed_step_mps` up to v_max) with each arrival speed above it."""
+    grid (`speed_step_mps` up to v_max) with each arrival speed above it. Read-only arrays, made once per
+    setting (every episode asks)."""
+    return _offer_grid(v_max_mps, speed_step_mps, tuple(arrival_fractions))
+
+
+@functools.lru_cache(maxsize=16)
+def _offer_grid(v_max_mps: float, speed_step_mps: float,
+                arrival_fractions: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     w, u = np.meshgrid(np.arange(speed_step_mps, v_max_mps, speed_step_mps),
                        v_max_mps * np.asarray(arrival_fractions))
-    return w[u > w], u[u > w]
+    holds, arrivals = w[u > w], u[u > w]
+    holds.flags.writeable = arrivals.flags.writeable = False
+    return holds, arrivals
 
 
 def slow_choices(pos_m: float, speed_mps: float, line_m: float, holds_mps: np.ndarray, arrivals_mps: np.ndarray,
@@ -171,11 +181,10 @@ def slow_choices(pos_m: float, speed_mps: float, line_m: float, holds_mps: np.nd
     changed_at = pos_m + np.abs(speed_mps * speed_mps - w * w) / (2 * a)
     ramp_at = np.maximum(changed_at, ramp_from)
     t = (np.abs(speed_mps - w) / a + np.maximum(0.0, ramp_from - changed_at) / w
-         + np.array([accel_time_s(x, d, a, v_max_mps)
-                     for x, d in zip(w.tolist(), np.maximum(0.0, line_m - ramp_at).tolist())]))
+         + accel_times_s(w, np.maximum(0.0, line_m - ramp_at), a, v_max_mps))
     arrive = np.floor(t / dt_s)
     order = np.lexsort((-u, arrive))
-    order = order[np.r_[True, np.diff(arrive[order]) > 0]]
+    order = order[np.concatenate(([True], np.diff(arrive[order]) > 0))]
     return w[order], ramp_from[order]
 
 
@@ -244,14 +253,22 @@ class ReservationTable:
 def cell_windows(plan: Plan, cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, ...]:
     """The tiles a plan still crosses, and per tile the first and last step it holds it: the stretch's
     entry and exit time, widened by the tile's buffer."""
-    live = cover.s_out_m >= plan.pos_m[0]
-    tiles, s_in, s_out = cover.tiles[live], cover.s_in_m[live], cover.s_out_m[live]
-    k = np.arange(len(plan.pos_m), dtype=float)
-    k_in = np.interp(s_in, plan.pos_m, k)
-    k_out = np.interp(s_out, plan.pos_m, k)
+    tiles, first, last = plans_windows([plan], cover, buffer_steps)
+    return tiles, first[0], last[0]
+
+
+def plans_windows(plans: list[Plan], cover: RouteCoverage, buffer_steps: np.ndarray) -> tuple[np.ndarray, ...]:
+    """`cell_windows` of plans from the same state (the same start and position, so the same tiles): the
+    tiles (T,), and first and last steps (R, T), one row per plan."""
+    live = cover.s_out_m >= plans[0].pos_m[0]
+    tiles = cover.tiles[live]
+    n = len(tiles)
+    edges = np.concatenate((cover.s_in_m[live], cover.s_out_m[live]))
+    k = np.array([np.interp(edges, p.pos_m, np.arange(len(p.pos_m), dtype=float)) for p in plans])
+    k = k.reshape(len(plans), 2 * n)
     pad = buffer_steps[tiles]
-    first = plan.start_step + np.maximum(np.floor(k_in - pad), 0).astype(np.int64)
-    last = plan.start_step + np.ceil(k_out + pad).astype(np.int64)
+    first = plans[0].start_step + np.maximum(np.floor(k[:, :n] - pad), 0).astype(np.int64)
+    last = plans[0].start_step + np.ceil(k[:, n:] + pad).astype(np.int64)
     return tiles, first, last
 
 
@@ -311,15 +328,19 @@ class AimController:
         self.humans = Humans(context, self.cover, self.buffer_steps, self.grid.n_tiles, c.human_accel_mps2,
                              c.human_decel_mps2)
         """The human drivers: never planned for, kept out of the way of (`_clear_of_humans`)."""
+        self._human = self.humans.flags if self.humans else None
+        """Per vehicle, human-driven; None without human drivers (the per-step loop's test)."""
 
     # ---- each step ---------------------------------------------------------------------------------
     def act(self, obs: Observation) -> np.ndarray:
-        dt, lim = self.ctx.dt_s, self.ctx.accel_limit_mps2
+        ctx = self.ctx
+        dt, lim, vmax = ctx.dt_s, ctx.accel_limit_mps2, ctx.v_max_mps
         step = int(round(obs.time_s / dt))
         status, plans = obs.status_codes, self.plans
         driving = [i for i, st in enumerate(status) if st == DRIVING]
         self._obs, self._driving = obs, driving
-        if self.humans:
+        human = self._human
+        if human:
             self.humans.begin(obs, step)
             self._next_ask_step = step  # a human's move can free the box at any step
         if step >= self._next_ask_step:
@@ -327,15 +348,15 @@ class AimController:
                 self._request(i, obs, step)
             waiting = [self.next_request[i] for i, p in enumerate(plans) if p is None]
             self._next_ask_step = max(step + 1, min(waiting, default=1 << 62))
-        accel = [0.0] * len(plans)
+        accel, speed = [0.0] * len(plans), obs.speed
         for i in driving:
-            plan = plans[i]
-            if self.humans.flags[i]:
+            if human and human[i]:
                 continue
+            plan = plans[i]
             if plan is not None:
                 k = step - plan.start_step + 1
-                target = plan.speed_list[k] if k < len(plan.speed_list) else self.ctx.v_max_mps
-                a = (target - obs.speed[i]) / dt
+                speeds = plan.speed_list
+                a = ((speeds[k] if k < len(speeds) else vmax) - speed[i]) / dt
             else:
                 a = self._approach(i, obs, driving)
             accel[i] = lim if a > lim else (-lim if a < -lim else a)
@@ -465,11 +486,9 @@ class AimController:
     def _free_plans(self, i: int, plans: list[Plan]) -> np.ndarray:
         """Which plans (all from i's state now) hold no reserved cell and none a human driver may reach
         first: the first tests of `_granted`, for several plans at once."""
-        windows = [cell_windows(p, self.cover[i], self.buffer_steps) for p in plans]
-        tiles = windows[0][0]  # the same for plans from the same position
+        tiles, first, last = plans_windows(plans, self.cover[i], self.buffer_steps)
         if not len(tiles):
             return np.ones(len(plans), dtype=bool)
-        first, last = np.array([w[1] for w in windows]), np.array([w[2] for w in windows])
         free = self.table.free_windows(tiles, first, last)
         if self.humans:
             free &= self.humans.before_block(i, self._earliest({}), tiles, last)

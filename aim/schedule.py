@@ -77,6 +77,14 @@ def accel_time_s(v0: float, dist_m: float, a: float, vmax: float) -> float:
     return (vmax - v0) / a + (dist_m - d_acc) / vmax
 
 
+def accel_times_s(v0: np.ndarray, dist_m: np.ndarray, a: float, vmax: float) -> np.ndarray:
+    """`accel_time_s` of many (v0, dist_m) at once, the same operations in the same order (so the same
+    numbers); dist_m >= 0."""
+    d_acc = np.maximum(0.0, (vmax * vmax - v0 * v0) / (2 * a))
+    ramp = (np.sqrt(v0 * v0 + 2 * a * dist_m) - v0) / a
+    return np.where(dist_m <= d_acc, ramp, (vmax - v0) / a + (dist_m - d_acc) / vmax)
+
+
 @dataclass(frozen=True)
 class VehicleModel:
     """What the schedule needs of one vehicle: time bounds per mode and time offsets along its route."""

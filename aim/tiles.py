@@ -7,6 +7,7 @@ then needs no geometry, only interpolation of those positions in time.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -34,10 +35,15 @@ class TileGrid:
         return self.origin_xy_m + (np.stack([cols.ravel(), rows.ravel()], axis=1) + 0.5) * self.tile_m
 
     def is_edge(self) -> np.ndarray:
-        """(n_tiles,) True for tiles on the border of the grid."""
+        """(n_tiles,) True for tiles on the border of the grid (read-only: one array per grid)."""
+        return self._edge
+
+    @cached_property
+    def _edge(self) -> np.ndarray:
         cols, rows = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
-        edge = (cols == 0) | (rows == 0) | (cols == self.shape[0] - 1) | (rows == self.shape[1] - 1)
-        return edge.ravel()
+        edge = ((cols == 0) | (rows == 0) | (cols == self.shape[0] - 1) | (rows == self.shape[1] - 1)).ravel()
+        edge.flags.writeable = False
+        return edge
 
 
 def grid_for_routes(routes: list[RoutePath], tile_m: float, width_m: float) -> TileGrid:

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from sumo_bridge.errors import SimulationError
-from sumo_bridge.types import stacked_states
+from sumo_bridge.types import columns, stacked_states
 
 FORMAT_VERSION = 5
 READABLE_VERSIONS = (2, 3, 4, 5)
@@ -94,7 +94,7 @@ def final_arrays(observations: list) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """(E, n, 6) states, (E, n) status and (E, n) human flags of each episode's last observation, for
     a shard."""
     return (stacked_states(observations).astype(np.float32),
-            np.array([o.status_codes for o in observations], dtype=np.int8),
+            columns(observations, "status_codes", np.int8),
             np.array([o.human for o in observations], dtype=np.uint8))
 
 

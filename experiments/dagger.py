@@ -33,7 +33,7 @@ from sumo_bridge.env import EnvConfig
 from sumo_bridge.episode import EpisodeRecord
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import ScenarioConfig, make_scenario
-from sumo_bridge.types import Controller, EpisodeContext, Observation, stacked_states
+from sumo_bridge.types import Controller, EpisodeContext, Observation, columns, stacked_states
 
 
 
@@ -149,8 +149,8 @@ def pack_rollouts(records: list[EpisodeRecord], labels: list[np.ndarray], target
         if len(lab) != len(obs):
             raise RuntimeError(f"rollout {rec.scenario.index}: {len(lab)} labels for {len(obs)} steps")
         states.append(stacked_states(obs).astype(np.float32))
-        status.append(np.array([o.status_codes for o in obs], dtype=np.int8))
-        route_pos.append(np.array([o.route_pos for o in obs], dtype=np.float32))
+        status.append(columns(obs, "status_codes", np.int8))
+        route_pos.append(columns(obs, "route_pos").astype(np.float32))
         rewards.append(rec.rewards.astype(np.float32))
         steps.append(np.arange(len(obs), dtype=np.int32))
         index[k] = (offset, len(obs), rec.metrics["collision"], SOURCES["rollout"], seed, rec.scenario.index,

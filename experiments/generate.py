@@ -26,7 +26,7 @@ from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.episode import EpisodeRecord, run_episode
 from sumo_bridge.errors import ConfigError
 from sumo_bridge.scenarios import make_scenario
-from sumo_bridge.types import stacked_states
+from sumo_bridge.types import Observation, columns, stacked_states
 
 
 @dataclass(frozen=True)
@@ -75,37 +75,56 @@ def _collision_episode(cfg: ExperimentConfig, env: IntersectionEnv, c: int) -> t
 
 
 def make_shard(cfg: ExperimentConfig, spec: ShardSpec) -> ShardData:
-    """Run one shard's episodes in this process."""
+    """Run one shard's episodes in this process. Each episode is turned into arrays as soon as it ends, so
+    its observations are freed then instead of piling up for the garbage collector to scan again and
+    again (a twelfth of a shard's time when a thousand episodes' were kept)."""
     env = _env(cfg)
     controller = make_controller(cfg.dataset.expert, sections={"aim": cfg.aim}) if spec.source == EXPERT_SOURCE else None
-    records = []
+    episodes = []
     for e in range(spec.first, spec.first + spec.count):
         if spec.source == EXPERT_SOURCE:
             scenario = make_scenario(cfg.env.network, cfg.scenario, "train", cfg.dataset.seed, e, per_combination=True)
-            records.append((run_episode(env, controller, scenario), e))
+            episodes.append(packed(run_episode(env, controller, scenario), e))
         else:
-            records.append(_collision_episode(cfg, env, e))
-    return pack(records, SOURCES[spec.source], cfg.dataset.seed)
+            episodes.append(packed(*_collision_episode(cfg, env, e)))
+    return pack(episodes, SOURCES[spec.source], cfg.dataset.seed)
 
 
-def pack(records: list[tuple[EpisodeRecord, int]], source: int, seed: int) -> ShardData:
-    """Concatenate episodes into a shard: the state before each action, the action, its reward."""
-    states, status, route_pos, actions, rewards, steps = [], [], [], [], [], []
-    index = np.zeros(len(records), dtype=EPISODE_DTYPE)
-    finals = [rec.observations[-1] for rec, _ in records]
+@dataclass(frozen=True)
+class Packed:
+    """One episode as a shard stores it: per step the state before the action, the action, its reward."""
+
+    states: np.ndarray
+    status: np.ndarray
+    route_pos: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    collision: bool
+    scenario_index: int
+    episode_return: float
+    final: Observation
+
+
+def packed(rec: EpisodeRecord, scenario_index: int) -> Packed:
+    obs = rec.observations[:-1]
+    return Packed(stacked_states(obs).astype(np.float32), columns(obs, "status_codes", np.int8),
+                  columns(obs, "route_pos").astype(np.float32), rec.actions_mps2.astype(np.float32),
+                  rec.rewards.astype(np.float32), rec.metrics["collision"], scenario_index, rec.metrics["return"],
+                  rec.observations[-1])
+
+
+def pack(episodes: list[Packed], source: int, seed: int) -> ShardData:
+    """Concatenate episodes into a shard."""
+    index = np.zeros(len(episodes), dtype=EPISODE_DTYPE)
     offset = 0
-    for k, (rec, scenario_index) in enumerate(records):
-        obs = rec.observations[:-1]
-        states.append(stacked_states(obs).astype(np.float32))
-        status.append(np.array([o.status_codes for o in obs], dtype=np.int8))
-        route_pos.append(np.array([o.route_pos for o in obs], dtype=np.float32))
-        actions.append(rec.actions_mps2.astype(np.float32))
-        rewards.append(rec.rewards.astype(np.float32))
-        steps.append(np.arange(len(obs), dtype=np.int32))
-        index[k] = (offset, len(obs), rec.metrics["collision"], source, seed, scenario_index, rec.metrics["return"])
-        offset += len(obs)
-    return ShardData(np.concatenate(states), np.concatenate(status), np.concatenate(route_pos), np.concatenate(actions),
-                     np.concatenate(rewards), np.concatenate(steps), index, *final_arrays(finals))
+    for k, ep in enumerate(episodes):
+        n = len(ep.actions)
+        index[k] = (offset, n, ep.collision, source, seed, ep.scenario_index, ep.episode_return)
+        offset += n
+    return ShardData(*(np.concatenate([getattr(ep, name) for ep in episodes])
+                       for name in ("states", "status", "route_pos", "actions", "rewards")),
+                     np.concatenate([np.arange(len(ep.actions), dtype=np.int32) for ep in episodes]), index,
+                     *final_arrays([ep.final for ep in episodes]))
 
 
 DATA_SECTIONS = ("aim", "dataset", "env", "scenario")

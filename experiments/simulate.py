@@ -135,7 +135,7 @@ controller starts each episode afresh in `reset`."""
 
 
 def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tuple]]]:
-    """Run scenarios `indices` of the job in this process."""
+    """Run scenarios `indices` of the job in this process: an episode row and its trajectory rows each."""
     scenarios = [make_scenario(job.env.network, job.scenario, job.stream, job.seed, i) for i in indices]
     if traits(job.controller).batched:
         import torch
@@ -144,20 +144,21 @@ def run_chunk(job: SimulateJob, indices: list[int]) -> list[tuple[dict, list[tup
         policy = make_batch_policy(job.controller, job.model_path, job.target_return, job.ensemble_age_weight,
                                    job.filter)
         records = run_batched(_tiled_for(job), policy, scenarios)
-    else:
-        key = f"{job.controller}:{job.model_path}:{job.filter}:{job.aim}"
-        if key not in _CONTROLLERS:
-            _CONTROLLERS[key] = make_controller(job.controller, job.model_path, job.filter, {"aim": job.aim})
-        controller = _CONTROLLERS[key]
-        env = _env_for(job, controller.junction_type)
-        records = [run_episode(env, controller, s) for s in scenarios]
-    out = []
-    for index, record in zip(indices, records):
-        row = {"scenario": index, "network": job.env.network, "controller": job.controller,
-               "vehicles": job.scenario.n_vehicles, "seed": job.seed, "stream": job.stream, **record.metrics}
-        traj = trajectory_rows(record, job.env.vehicle.length_m, job.env.vehicle.width_m) if job.trajectories else []
-        out.append((row, traj))
-    return out
+        return [_rows(job, index, record) for index, record in zip(indices, records)]
+    key = f"{job.controller}:{job.model_path}:{job.filter}:{job.aim}"
+    if key not in _CONTROLLERS:
+        _CONTROLLERS[key] = make_controller(job.controller, job.model_path, job.filter, {"aim": job.aim})
+    controller = _CONTROLLERS[key]
+    env = _env_for(job, controller.junction_type)
+    # each record's rows as soon as it ends: its observations are freed then, not kept for the chunk
+    return [_rows(job, index, run_episode(env, controller, s)) for index, s in zip(indices, scenarios)]
+
+
+def _rows(job: SimulateJob, index: int, record: EpisodeRecord) -> tuple[dict, list[tuple]]:
+    row = {"scenario": index, "network": job.env.network, "controller": job.controller,
+           "vehicles": job.scenario.n_vehicles, "seed": job.seed, "stream": job.stream, **record.metrics}
+    traj = trajectory_rows(record, job.env.vehicle.length_m, job.env.vehicle.width_m) if job.trajectories else []
+    return row, traj
 
 
 def _chunks(job: SimulateJob, workers: int) -> tuple[int, Iterator[list[int]]]:

@@ -18,10 +18,11 @@ class Uncoordinated:
     junction_type = "priority"
 
     def reset(self, context: EpisodeContext) -> None:
-        self._accel_mps2 = context.accel_limit_mps2
+        self._accels_mps2 = np.full(len(context.scenario.vehicles), context.accel_limit_mps2)
+        self._accels_mps2.flags.writeable = False  # the same answer every step: made once, shared
 
     def act(self, obs: Observation) -> np.ndarray:
-        return np.full(len(obs.status_codes), self._accel_mps2)
+        return self._accels_mps2
 
 
 class RandomController:

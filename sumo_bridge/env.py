@@ -190,6 +190,15 @@ class IntersectionEnv:
         for r in self.routes.values():
             self.session.add_route(r.route_id, r.edges)
         self._after_human: list[bool] = []
+        self._route_start = {r.route_id: self._start_of(r) for r in self.routes.values()}
+        """Per route: entry x, y and angle, destination, lane offsets, in this copy's frame (set once)."""
+        self._free_flow_memo: dict[tuple[str, float, float], int] = {}
+
+    def _start_of(self, r: RoutePath) -> tuple:
+        ox, oy = self._origin
+        return (float(r.points_xy_m[0, 0]) - ox, float(r.points_xy_m[0, 1]) - oy, float(r.angle_deg_at(0.0)),
+                (float(r.destination_xy_m[0]) - ox, float(r.destination_xy_m[1]) - oy),
+                dict(zip(r.lanes, r.lane_start_m.tolist())))
 
     # ---- episode start -------------------------------------------------------------------------
     def reset(self, scenario: Scenario, drive: bool = True) -> Observation:
@@ -376,12 +385,12 @@ class IntersectionEnv:
         """First step at which two footprints could touch; a departure makes it now."""
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
-        ox, oy = self._origin
-        self.x = [float(r.points_xy_m[0, 0]) - ox for r in routes]
-        self.y = [float(r.points_xy_m[0, 1]) - oy for r in routes]
-        self.angle = [float(r.angle_deg_at(0.0)) for r in routes]
-        self._dest = tuple((float(r.destination_xy_m[0]) - ox, float(r.destination_xy_m[1]) - oy) for r in routes)
-        self._lane_offsets = [dict(zip(r.lanes, r.lane_start_m.tolist())) for r in routes]
+        starts = [self._route_start[r.route_id] for r in routes]
+        self.x = [st[0] for st in starts]
+        self.y = [st[1] for st in starts]
+        self.angle = [st[2] for st in starts]
+        self._dest = tuple(st[3] for st in starts)
+        self._lane_offsets = [st[4] for st in starts]
         self._odometer_offset = [0.0] * n
         self.depart_step = [-1] * n
         self.exit_step = [-1] * n
@@ -421,24 +430,20 @@ class IntersectionEnv:
 
     def _apply(self, accel_mps2: list[float]) -> None:
         lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
-        ids, speeds = [], []
         noise = None
         if self._noise is not None:
             u = self.cfg.speed_noise
             noise = self._noise.uniform(-u, u, size=len(self.speed)).tolist()
-        human = self.human
+        human, speed, ids, set_speed = self.human, self.speed, self.ids, self.session.set_speed
         for i in self.driving:
             if human[i]:  # SUMO drives it; a command to it is ignored
                 continue
             a = accel_mps2[i]
             a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
-            v = self.speed[i] + a * dt
+            v = speed[i] + a * dt
             if noise is not None:
                 v *= 1.0 + noise[i]
-            ids.append(self.ids[i])
-            speeds.append(vmax if v > vmax else (0.0 if v < 0.0 else v))
-        if ids:
-            self.session.set_speeds(ids, speeds)
+            set_speed(ids[i], vmax if v > vmax else (0.0 if v < 0.0 else v))
 
     def absorb(self, events: StepEvents) -> StepResult:
         """Take in what the simulation step did to this env's vehicles (others' are ignored)."""
@@ -453,7 +458,7 @@ class IntersectionEnv:
             self._admit()
         if self.held:
             self._let_in_held()
-        pairs = self._collisions(collisions)
+        pairs = self._collisions(collisions) if collisions or self.step_count >= self._geometry_due else ()
         reward = self._reward(pairs)
         if pairs:
             self.collision_pairs.update(pairs)
@@ -489,13 +494,21 @@ class IntersectionEnv:
                 lane, lane_pos = self.session.lane_position(vid)
                 # Odometer plus this offset is the route position (checked exact to 1e-13 m).
                 self._odometer_offset[i] = self._lane_offsets[i][lane] + lane_pos
-                self.free_flow[i] = free_flow_steps(self._odometer_offset[i], self.scenario.vehicles[i].entry_speed_mps,
-                                                    self.vehicle_routes[i], self.cfg)
+                self.free_flow[i] = self._free_flow(i)
                 if self.drive and not self.human[i]:
                     self.session.take_control(vid)
                 elif self.drive and self._automated_ids:
                     self.session.ignore_at_junctions(vid, self._automated_ids)
         self.driving.sort()
+
+    def _free_flow(self, i: int) -> int:
+        """`free_flow_steps` of vehicle i from where it entered; entries repeat, so each is worked out once."""
+        route, speed = self.vehicle_routes[i], self.scenario.vehicles[i].entry_speed_mps
+        key = (route.route_id, self._odometer_offset[i], speed)
+        steps = self._free_flow_memo.get(key)
+        if steps is None:
+            steps = self._free_flow_memo[key] = free_flow_steps(key[1], speed, route, self.cfg)
+        return steps
 
     def _check_insertions(self) -> None:
         pending = set(self.pending) | set(self.held)
@@ -514,8 +527,12 @@ class IntersectionEnv:
         ids, xs, ys, speed, angle, route_pos, offset = (self.ids, self.x, self.y, self.speed, self.angle,
                                                         self.route_pos, self._odometer_offset)
         ox, oy = self._origin
-        for i, ((x, y), v, a, odo) in zip(driving, self.session.read([ids[i] for i in driving])):
-            xs[i], ys[i], speed[i], angle[i], route_pos[i] = x - ox, y - oy, v, a, offset[i] + odo
+        position, get_speed, get_angle, odometer = self.session.readers
+        for i in driving:
+            vid = ids[i]
+            x, y = position(vid, False)
+            xs[i], ys[i], route_pos[i] = x - ox, y - oy, offset[i] + odometer(vid)
+            speed[i], angle[i] = get_speed(vid), get_angle(vid)
 
     def _collisions(self, sumo_pairs: tuple[tuple[str, str], ...]) -> tuple[tuple[int, int], ...]:
         found: set[tuple[int, int]] = set()
@@ -547,7 +564,10 @@ class IntersectionEnv:
     def _reward(self, pairs: tuple[tuple[int, int], ...]) -> float:
         c = self.cfg
         speed, v_min = self.speed, c.v_min_mps
-        speed_term = sum([speed[i] - v_min for i in self.driving]) / (c.v_max_mps - v_min)
+        if v_min == 0.0:  # the same sum, without a subtraction per vehicle
+            speed_term = sum(map(speed.__getitem__, self.driving)) / c.v_max_mps
+        else:
+            speed_term = sum([speed[i] - v_min for i in self.driving]) / (c.v_max_mps - v_min)
         if not pairs:
             return c.reward_speed_weight * speed_term
         newly = {k for pair in pairs for k in pair if not self.collided[k]}

@@ -7,7 +7,7 @@ import numpy as np
 
 from sumo_bridge.env import IntersectionEnv
 from sumo_bridge.scenarios import Scenario
-from sumo_bridge.types import DRIVING, LEFT, WAITING, Controller, Observation
+from sumo_bridge.types import DRIVING, LEFT, WAITING, Controller, Observation, columns
 
 
 @dataclass(frozen=True)
@@ -25,8 +25,8 @@ class EpisodeRecord:
 
 def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.ndarray:
     """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]."""
-    speed = np.array([o.speed for o in observations], dtype=float)
-    status = np.array([o.status_codes for o in observations])
+    speed = columns(observations, "speed")
+    status = columns(observations, "status_codes", np.int64)
     both = (status[:-1] == DRIVING) & (status[1:] == DRIVING)
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
@@ -37,9 +37,9 @@ STOP_MPS = 0.1
 
 def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray) -> float:
     """Share of the vehicles that entered which stood still (below `STOP_MPS`) before the box."""
-    speed = np.array([o.speed for o in observations], dtype=float)
-    pos = np.array([o.route_pos for o in observations], dtype=float)
-    status = np.array([o.status_codes for o in observations])
+    speed = columns(observations, "speed")
+    pos = columns(observations, "route_pos")
+    status = columns(observations, "status_codes", np.int64)
     stopped = ((status == DRIVING) & (speed < STOP_MPS) & (pos < box_entry_m)).any(axis=0)
     entered = (status != WAITING).any(axis=0)
     return float(stopped[entered].mean()) if entered.any() else 0.0
@@ -91,7 +91,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "mean_delay_s": _mean_s(delays),
         "mean_delay_automated_s": _mean_s(delays[~human]),
         "mean_delay_human_s": _mean_s(delays[human]),
-        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.context.routes])),
+        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.vehicle_routes])),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),

@@ -86,25 +86,21 @@ def candidate_pairs(indices: list[int], front_x_m: list[float], front_y_m: list[
     apart than twice that cannot overlap. Pure Python: cheaper than numpy for a dozen vehicles.
     """
     reach = 2.0 * math.sqrt(length_m * length_m + width_m * width_m / 4)
-    reach_sq = reach * reach
-    xs = [front_x_m[i] for i in indices]
-    ys = [front_y_m[i] for i in indices]
-    out, nearest_sq = [], math.inf
-    for a in range(len(xs) - 1):
-        xi, yi = xs[a], ys[a]
-        for b in range(a + 1, len(xs)):
-            dx, dy = xi - xs[b], yi - ys[b]
-            d_sq = dx * dx + dy * dy
-            if d_sq <= reach_sq:
+    fronts = [complex(front_x_m[i], front_y_m[i]) for i in indices]  # abs() of a difference: one call
+    out, nearest = [], math.inf
+    n = len(fronts)
+    for a in range(n - 1):
+        za = fronts[a]
+        for b in range(a + 1, n):
+            d = abs(za - fronts[b])
+            if d <= reach:
                 out.append((indices[a], indices[b]))
-            elif d_sq < nearest_sq:
-                nearest_sq = d_sq
-    return out, (math.sqrt(nearest_sq) - reach if nearest_sq < math.inf else math.inf)
+            elif d < nearest:
+                nearest = d
+    return out, nearest - reach
 
 
-def _corners_py(x: float, y: float, angle_deg: float, length_m: float, width_m: float) -> list[tuple[float, float]]:
-    a = math.radians(angle_deg)
-    hx, hy = math.sin(a), math.cos(a)
+def _corners_py(x: float, y: float, hx: float, hy: float, length_m: float, width_m: float) -> list[tuple[float, float]]:
     nx, ny = hy * width_m / 2, -hx * width_m / 2
     tx, ty = x - hx * length_m, y - hy * length_m
     return [(x + nx, y + ny), (x - nx, y - ny), (tx - nx, ty - ny), (tx + nx, ty + ny)]
@@ -114,9 +110,18 @@ def rectangles_overlap(a: tuple[float, float, float], b: tuple[float, float, flo
                        width_m: float) -> bool:
     """Whether two vehicles' rectangles, given as (front x, front y, SUMO angle), overlap or touch.
 
-    The same separating-axis test as `overlapping_pairs`, in plain Python for one pair on the hot path.
+    The same separating-axis test as `overlapping_pairs`, in plain Python for one pair on the hot path;
+    first, rectangles whose centres are further apart than the two half-diagonals cannot meet, which
+    settles most pairs, such as a follower a gap behind its leader.
     """
-    ca, cb = _corners_py(*a, length_m, width_m), _corners_py(*b, length_m, width_m)
+    ra, rb = math.radians(a[2]), math.radians(b[2])
+    hax, hay, hbx, hby = math.sin(ra), math.cos(ra), math.sin(rb), math.cos(rb)
+    half = length_m / 2
+    dx = (a[0] - hax * half) - (b[0] - hbx * half)
+    dy = (a[1] - hay * half) - (b[1] - hby * half)
+    if dx * dx + dy * dy > length_m * length_m + width_m * width_m + 1e-9:
+        return False
+    ca, cb = _corners_py(a[0], a[1], hax, hay, length_m, width_m), _corners_py(b[0], b[1], hbx, hby, length_m, width_m)
     for poly in (ca, cb):
         for k in range(2):
             ex, ey = poly[k + 1][0] - poly[k][0], poly[k + 1][1] - poly[k][1]

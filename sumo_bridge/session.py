@@ -33,6 +33,8 @@ _get_angle, _get_distance = _libsumo.vehicle_getAngle, _libsumo.vehicle_getDista
 _set_speed = _libsumo.vehicle_setSpeed
 _departed, _arrived = _libsumo.simulation_getDepartedIDList, _libsumo.simulation_getArrivedIDList
 _collisions = _libsumo.simulation_getCollisions
+_step = _libsumo.simulation_step
+"""The compiled step, without libsumo's wrapper that also runs step listeners (the suite adds none)."""
 
 
 @dataclass(frozen=True)
@@ -186,20 +188,18 @@ class SumoSession:
         follows any vehicle ahead of it on its lane)."""
         libsumo.vehicle.setParameter(vehicle_id, "junctionModel.ignoreIDs", " ".join(foe_ids))
 
-    def set_speeds(self, vehicle_ids: list[str], speed_mps: list[float]) -> None:
-        """Speeds for the next step; each must be >= 0 (a negative one hands the vehicle back to SUMO)."""
-        for vid, v in zip(vehicle_ids, speed_mps):
-            _set_speed(vid, v)
+    set_speed = staticmethod(_set_speed)
+    """set_speed(id, v): one vehicle's speed for the next step, >= 0 (a negative one hands the vehicle back
+    to SUMO). The compiled call itself: the env's step makes it for every vehicle."""
+    readers = (_get_position, _get_speed, _get_angle, _get_distance)
+    """position(id, False), speed(id), angle(id), odometer(id) of a vehicle after the last step (`Reading`):
+    the compiled getters themselves, which the env's step calls for every vehicle (plain getters are
+    cheaper than subscriptions here)."""
 
     def step(self) -> StepEvents:
-        libsumo.simulationStep()
+        _step(0.0)
         collisions = _collisions()
         return (_departed(), _arrived(), tuple((c.collider, c.victim) for c in collisions) if collisions else ())
-
-    def read(self, vehicle_ids: list[str]) -> list[Reading]:
-        """State of the given vehicles after the last step (plain getters: cheaper than subscriptions here)."""
-        pos, speed, angle, odo = _get_position, _get_speed, _get_angle, _get_distance
-        return [(pos(v, False), speed(v), angle(v), odo(v)) for v in vehicle_ids]
 
     def lane_position(self, vehicle_id: str) -> tuple[str, float]:
         """Lane id and front-bumper position on it [m]."""

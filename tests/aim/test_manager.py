@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aim.manager import (AimConfig, Plan, ReservationTable, keeps_distance, play_forward, slow_profiles, stop_and_go,
-                         tile_cells)
+from aim.manager import (AimConfig, Plan, ReservationTable, keeps_distance, offer_grid, plans_windows, play_forward,
+                         slow_profiles, stop_and_go, tile_cells)
 from aim.tiles import RouteCoverage
 from experiments.simulate import SimulateJob, simulate
 from sumo_bridge.env import EnvConfig
@@ -52,6 +52,29 @@ def test_stop_and_go_stands_before_its_stop_and_leaves_from_rest():
     # rather than creeping on for as long as the route takes at a braking step's speed (1,333 s)
     v, s, stand = stop_and_go(30.0, 4e-10, 60.0, 120.0, 0.1, 13.89, 1.5)
     assert stand == 1 and s[stand] - 30.0 < 1e-9 and v[stand + 1] == pytest.approx(0.15) and len(v) < 200
+
+
+def test_windows_of_many_plans_are_each_plans_own():
+    cover = RouteCoverage(np.array([3, 4, 5, 9]), np.array([20.0, 40.0, 60.0, 95.0]), np.array([30.0, 55.0, 80.0, 110.0]),
+                          20.0, 110.0)
+    hold, ramp = np.array([4.0, 8.0, 12.0]), np.array([40.0, 50.0, 30.0])
+    v, s = slow_profiles(45.0, 10.0, hold, ramp, 120.0, 0.1, 13.89, 1.5)
+    plans = [Plan(7, v[r], s[r]) for r in range(len(v))]
+    buffers = np.linspace(0.0, 2.5, 10)
+    tiles, first, last = plans_windows(plans, cover, buffers)
+    assert tiles.tolist() == [4, 5, 9]  # the tile left behind (its stretch ends before 45 m) is dropped
+    for r, plan in enumerate(plans):  # per plan: the steps its front enters and leaves each stretch, padded
+        k = np.arange(len(plan.pos_m), dtype=float)
+        k_in, k_out = np.interp(cover.s_in_m[1:], plan.pos_m, k), np.interp(cover.s_out_m[1:], plan.pos_m, k)
+        assert first[r].tolist() == (7 + np.maximum(np.floor(k_in - buffers[tiles]), 0)).astype(int).tolist()
+        assert last[r].tolist() == (7 + np.ceil(k_out + buffers[tiles])).astype(int).tolist()
+
+
+def test_the_offer_grid_is_made_once_per_setting_and_not_to_be_changed():
+    holds, arrivals = offer_grid(13.89, 1.0, [1.0, 0.5])
+    assert offer_grid(13.89, 1.0, (1.0, 0.5))[0] is holds and np.all(arrivals > holds)
+    with pytest.raises(ValueError):
+        holds[0] = 0.0
 
 
 def test_free_shifts_finds_the_first_time_a_set_of_cells_is_free():

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from aim.optimal import plan_position, position_plan
 from aim.schedule import (
     Kinematics,
+    accel_time_s,
+    accel_times_s,
     ScheduleConfig,
     build_problem,
     conflict_stretches,
@@ -79,3 +82,12 @@ def test_executed_schedule_is_collision_free_and_beats_aim(network, sumo_pool):
     assert opt["collision"].sum() == 0 and not opt["stuck"].any()
     assert opt["max_abs_accel_mps2"].max() <= 1.5 + 1e-9
     assert opt["length_s"].mean() < aim["length_s"].mean()
+
+
+def test_accel_times_are_the_scalar_formula_number_for_number():
+    rng = np.random.default_rng(11)
+    v0, dist = rng.uniform(0.0, 13.89, 500), rng.uniform(0.0, 150.0, 500)
+    dist[:50] = np.maximum(0.0, (13.89 ** 2 - v0[:50] ** 2) / 3.0)  # exactly where the ramp ends
+    dist[50:60] = 0.0
+    many = accel_times_s(v0, dist, 1.5, 13.89)
+    assert many.tolist() == [accel_time_s(a, d, 1.5, 13.89) for a, d in zip(v0.tolist(), dist.tolist())]

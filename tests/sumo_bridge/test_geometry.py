@@ -48,3 +48,15 @@ def test_plain_python_test_agrees_with_numpy_and_prefilter_misses_nothing():
             assert pairs == [(0, 1)]
         else:
             assert pairs == [(0, 1)] or slack == pytest.approx(np.linalg.norm(front[0] - front[1]) - 2 * np.hypot(L, W / 2))
+
+
+def test_rectangles_touching_corner_to_corner_count_and_a_hair_apart_do_not():
+    # Both head north; b's rear-left corner is a's front-right corner, so their centres are exactly
+    # the two half-diagonals apart: the bound below which the plain test looks at a pair at all.
+    a = (0.0, 0.0, 0.0)
+    assert rectangles_overlap(a, (W, L, 0.0), L, W)
+    assert not rectangles_overlap(a, (W + 1e-6, L, 0.0), L, W)
+    assert not rectangles_overlap(a, (W, L + 1e-6, 0.0), L, W)
+    # a follower a gap behind its leader, the case the centre test settles most often
+    assert not rectangles_overlap((0.0, 0.0, 90.0), (-L - 0.5, 0.0, 90.0), L, W)
+    assert rectangles_overlap((0.0, 0.0, 90.0), (-L, 0.0, 90.0), L, W)
