@@ -164,6 +164,14 @@ def free_flow_steps(route_pos_m: float, speed_mps: float, route: RoutePath, cfg:
     return steps
 
 
+def _truncation_step(dt_s: float, max_episode_s: float) -> int:
+    """The first step count k with k dt >= the episode limit (to 1e-9 s), as every step would test it."""
+    k = max(0, int(max_episode_s / dt_s) - 2)
+    while k * dt_s < max_episode_s - 1e-9:
+        k += 1
+    return k
+
+
 class IntersectionEnv:
     """Episodes of one network and junction type on this process's SUMO session."""
 
@@ -193,6 +201,8 @@ class IntersectionEnv:
         self._route_start = {r.route_id: self._start_of(r) for r in self.routes.values()}
         """Per route: entry x, y and angle, destination, lane offsets, in this copy's frame (set once)."""
         self._free_flow_memo: dict[tuple[str, float, float], int] = {}
+        self._last_step = _truncation_step(cfg.dt_s, cfg.max_episode_s)
+        """The step whose end truncates the episode."""
 
     def _start_of(self, r: RoutePath) -> tuple:
         ox, oy = self._origin
@@ -385,6 +395,8 @@ class IntersectionEnv:
         """First step at which two footprints could touch; a departure makes it now."""
         self.route_pos = [0.0] * n
         self.speed = [0.0] * n
+        self._commanded: list[float | None] = [None] * n
+        """Per vehicle, the speed last set in SUMO (None: none yet)."""
         starts = [self._route_start[r.route_id] for r in routes]
         self.x = [st[0] for st in starts]
         self.y = [st[1] for st in starts]
@@ -422,28 +434,30 @@ class IntersectionEnv:
 
     def apply(self, accel_mps2: np.ndarray | None) -> None:
         """Command the speeds of the coming step."""
-        if self.drive:
-            accel = accel_mps2.tolist() if isinstance(accel_mps2, np.ndarray) else accel_mps2
-            if accel is None or len(accel) != len(self.speed):
-                raise ValueError(f"need {len(self.speed)} accelerations, got {accel_mps2!r}")
-            self._apply(accel)
-
-    def _apply(self, accel_mps2: list[float]) -> None:
+        if not self.drive:
+            return
+        accel = accel_mps2.tolist() if isinstance(accel_mps2, np.ndarray) else accel_mps2
+        if accel is None or len(accel) != len(self.speed):
+            raise ValueError(f"need {len(self.speed)} accelerations, got {accel_mps2!r}")
         lim, dt, vmax = self.cfg.accel_limit_mps2, self.cfg.dt_s, self.cfg.v_max_mps
         noise = None
         if self._noise is not None:
             u = self.cfg.speed_noise
             noise = self._noise.uniform(-u, u, size=len(self.speed)).tolist()
         human, speed, ids, set_speed = self.human, self.speed, self.ids, self.session.set_speed
+        commanded = self._commanded
         for i in self.driving:
             if human[i]:  # SUMO drives it; a command to it is ignored
                 continue
-            a = accel_mps2[i]
+            a = accel[i]
             a = 0.0 if a != a else (lim if a > lim else (-lim if a < -lim else a))  # NaN counts as 0
             v = speed[i] + a * dt
             if noise is not None:
                 v *= 1.0 + noise[i]
-            set_speed(ids[i], vmax if v > vmax else (0.0 if v < 0.0 else v))
+            v = vmax if v > vmax else (0.0 if v < 0.0 else v)
+            if v != commanded[i]:  # SUMO keeps a set speed until it is set again: cruising costs no call
+                set_speed(ids[i], v)
+                commanded[i] = v
 
     def absorb(self, events: StepEvents) -> StepResult:
         """Take in what the simulation step did to this env's vehicles (others' are ignored)."""
@@ -465,7 +479,7 @@ class IntersectionEnv:
             if self.cfg.remove_collided and not self.cfg.end_on_collision:
                 self._remove_collided(pairs)
         terminated = self._left + self.dropped == len(self.status) or (self.cfg.end_on_collision and bool(pairs))
-        return StepResult(self.observation(reward), reward, terminated, self._truncated(), pairs)
+        return StepResult(self.observation(reward), reward, terminated, self.step_count >= self._last_step, pairs)
 
     def _remove_collided(self, pairs: tuple[tuple[int, int], ...]) -> None:
         for i in sorted({k for pair in pairs for k in pair}):
@@ -574,9 +588,6 @@ class IntersectionEnv:
         for k in newly:
             self.collided[k] = True
         return c.reward_speed_weight * speed_term - c.reward_collision_penalty * len(newly)
-
-    def _truncated(self) -> bool:
-        return self.step_count * self.cfg.dt_s >= self.cfg.max_episode_s - 1e-9
 
     def observation(self, reward: float = 0.0) -> Observation:
         return Observation(round(self.step_count * self.cfg.dt_s, 9), tuple(self.x), tuple(self.y), tuple(self.speed),

@@ -23,10 +23,17 @@ class EpisodeRecord:
     metrics: dict[str, float | int | bool]
 
 
-def executed_accels(observations: tuple[Observation, ...], dt_s: float) -> np.ndarray:
-    """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]."""
-    speed = columns(observations, "speed")
-    status = columns(observations, "status_codes", np.int64)
+def episode_columns(observations: tuple[Observation, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, n) speed, route position and status of every observation: read once for an episode's summary."""
+    return (columns(observations, "speed"), columns(observations, "route_pos"),
+            columns(observations, "status_codes", np.int64))
+
+
+def executed_accels(observations: tuple[Observation, ...], dt_s: float,
+                    cols: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
+    """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]; `cols` are
+    the observations' `episode_columns` where already read."""
+    speed, _, status = cols or episode_columns(observations)
     both = (status[:-1] == DRIVING) & (status[1:] == DRIVING)
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
@@ -35,11 +42,10 @@ STOP_MPS = 0.1
 """A vehicle slower than this before the junction box counts as having stopped there [m/s]."""
 
 
-def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray) -> float:
+def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray,
+                  cols: tuple[np.ndarray, ...] | None = None) -> float:
     """Share of the vehicles that entered which stood still (below `STOP_MPS`) before the box."""
-    speed = columns(observations, "speed")
-    pos = columns(observations, "route_pos")
-    status = columns(observations, "status_codes", np.int64)
+    speed, pos, status = cols or episode_columns(observations)
     stopped = ((status == DRIVING) & (speed < STOP_MPS) & (pos < box_entry_m)).any(axis=0)
     entered = (status != WAITING).any(axis=0)
     return float(stopped[entered].mean()) if entered.any() else 0.0
@@ -59,23 +65,29 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
         observations.append(obs)
         if result.terminated or result.truncated:
             break
-    executed = executed_accels(tuple(observations), env.cfg.dt_s)
+    observations = tuple(observations)
+    cols = episode_columns(observations)
+    executed = executed_accels(observations, env.cfg.dt_s, cols)
     lim = env.cfg.accel_limit_mps2
     acts = np.clip(np.nan_to_num(np.asarray(actions, dtype=float)), -lim, lim) if controller.drives else executed
-    metrics = summarise(env, tuple(observations), np.asarray(rewards), executed)
+    metrics = summarise(env, observations, np.asarray(rewards), executed, cols)
     extra = getattr(controller, "episode_metrics", None)  # a filtered controller's interventions
     if extra is not None:
         metrics.update(extra())
-    return EpisodeRecord(scenario, tuple(observations), acts, np.asarray(rewards), metrics)
+    return EpisodeRecord(scenario, observations, acts, np.asarray(rewards), metrics)
 
 
 def _mean_s(delays_s: np.ndarray) -> float:
-    """Mean of the delays of the vehicles that left; NaN where none did (or there are none)."""
-    return float(np.nanmean(delays_s)) if np.any(~np.isnan(delays_s)) else float("nan")
+    """Mean of the delays of the vehicles that left; NaN where none did (or there are none). The sum and
+    the division of `np.nanmean`, without its checks."""
+    left = ~np.isnan(delays_s)
+    n = int(left.sum())
+    return float(np.where(left, delays_s, 0.0).sum() / n) if n else float("nan")
 
 
 def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
-              executed: np.ndarray) -> dict[str, float | int | bool]:
+              executed: np.ndarray, cols: tuple[np.ndarray, ...] | None = None) -> dict[str, float | int | bool]:
+    """The episode's metrics; `cols` are the observations' `episode_columns` where already read."""
     last = observations[-1]
     all_left = sum(st == LEFT for st in last.status_codes) + env.dropped == len(last.status_codes)
     delays, human = env.delays_s(), np.array(env.human, dtype=bool)
@@ -91,7 +103,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "mean_delay_s": _mean_s(delays),
         "mean_delay_automated_s": _mean_s(delays[~human]),
         "mean_delay_human_s": _mean_s(delays[human]),
-        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.vehicle_routes])),
+        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.vehicle_routes]), cols),
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),

@@ -246,8 +246,8 @@ class SumoSession:
 
     def run_free(self) -> int:
         """Step until no vehicle is running or scheduled, with no per-step Python work; returns steps."""
-        steps = 0
-        while libsumo.simulation.getMinExpectedNumber() > 0:
-            libsumo.simulationStep()
+        steps, expected = 0, _libsumo.simulation_getMinExpectedNumber
+        while expected() > 0:
+            _step(0.0)
             steps += 1
         return steps

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sumo_bridge.controllers import Uncoordinated
-from sumo_bridge.env import EnvConfig, check_scenario
+from sumo_bridge.env import EnvConfig, _truncation_step, check_scenario
 from sumo_bridge.episode import run_episode
 from sumo_bridge.gym_env import IntersectionGymEnv
 from sumo_bridge.errors import ConfigError
@@ -166,3 +166,10 @@ def test_scenarios_whose_entries_leave_no_room_are_refused(scenario, refused):
     else:
         with pytest.raises(ConfigError, match=refused):
             check_scenario(EnvConfig(), scenario)
+
+
+@pytest.mark.parametrize("dt_s", [0.1, 0.05, 0.2, 0.3, 1.0])
+@pytest.mark.parametrize("max_s", [120.0, 60.0, 7.3, 0.1, 0.3])
+def test_the_truncation_step_is_the_first_at_the_episode_limit(dt_s, max_s):
+    k = _truncation_step(dt_s, max_s)
+    assert k * dt_s >= max_s - 1e-9 and (k == 0 or (k - 1) * dt_s < max_s - 1e-9)
