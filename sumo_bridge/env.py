@@ -47,7 +47,9 @@ class EnvConfig:
     speed_noise: float = 0.0
     """Velocity noise u_max: each driven vehicle's executed speed is the commanded one times 1 + u,
     u uniform in [-u_max, u_max], drawn per vehicle per step (then clipped to [0, v_max]). The draws
-    of an episode depend on its scenario only. SUMO's own drivers are not perturbed."""
+    of an episode depend on its scenario only. SUMO's own drivers are not perturbed. In an experiment
+    file it applies to making the model (the dataset, DAgger's rollouts, the choice among kept models);
+    the tables' evaluations set their own (none, or Table III's `evaluate.speed_noise`)."""
 
     max_in_area: int = 0
     """0: every vehicle enters at its scenario time. Else continuous flow: a vehicle enters only while
