@@ -264,8 +264,7 @@ def plans_windows(plans: list[Plan], cover: RouteCoverage, buffer_steps: np.ndar
     tiles = cover.tiles[live]
     n = len(tiles)
     edges = np.concatenate((cover.s_in_m[live], cover.s_out_m[live]))
-    k = np.array([np.interp(edges, p.pos_m, np.arange(len(p.pos_m), dtype=float)) for p in plans])
-    k = k.reshape(len(plans), 2 * n)
+    k = np.array([np.interp(edges, p.pos_m, np.arange(len(p.pos_m), dtype=float)) for p in plans])  # (R, 2T)
     pad = buffer_steps[tiles]
     first = plans[0].start_step + np.maximum(np.floor(k[:, :n] - pad), 0).astype(np.int64)
     last = plans[0].start_step + np.ceil(k[:, n:] + pad).astype(np.int64)

@@ -11,7 +11,7 @@ from typing import Protocol
 import numpy as np
 
 from sumo_bridge.env import EnvConfig, IntersectionEnv
-from sumo_bridge.episode import EpisodeRecord, episode_columns, executed_accels, summarise
+from sumo_bridge.episode import EpisodeRecord, episode_record
 from sumo_bridge.scenarios import Scenario
 from sumo_bridge.session import SumoSession
 from sumo_bridge.netbuild import net_file
@@ -76,13 +76,7 @@ def run_batched(tiled: TiledEnvs, policy: BatchPolicy, scenarios: list[Scenario]
 
 
 def _record(env: IntersectionEnv, st: dict, slot_metrics, slot: int) -> EpisodeRecord:
-    observations = tuple(st["obs"])
-    rewards = np.asarray(st["rewards"])
-    cols = episode_columns(observations)
-    executed = executed_accels(observations, env.cfg.dt_s, cols)
-    lim = env.cfg.accel_limit_mps2
-    actions = np.clip(np.nan_to_num(np.asarray(st["actions"], dtype=float)), -lim, lim)
-    metrics = summarise(env, observations, rewards, executed, cols)
+    record = episode_record(env, st["obs"], st["actions"], st["rewards"])
     if slot_metrics is not None:  # a filtered policy's interventions
-        metrics.update(slot_metrics(slot))
-    return EpisodeRecord(env.scenario, observations, actions, rewards, metrics)
+        record.metrics.update(slot_metrics(slot))
+    return record

@@ -24,16 +24,13 @@ class EpisodeRecord:
 
 
 def episode_columns(observations: tuple[Observation, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(T, n) speed, route position and status of every observation: read once for an episode's summary."""
+    """(T, n) speed, route position and status of every observation."""
     return (columns(observations, "speed"), columns(observations, "route_pos"),
             columns(observations, "status_codes", np.int64))
 
 
-def executed_accels(observations: tuple[Observation, ...], dt_s: float,
-                    cols: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
-    """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]; `cols` are
-    the observations' `episode_columns` where already read."""
-    speed, _, status = cols or episode_columns(observations)
+def _executed(speed: np.ndarray, status: np.ndarray, dt_s: float) -> np.ndarray:
+    """(T, n) speed change per step of vehicles driving at both ends of it, 0 elsewhere [m/s^2]."""
     both = (status[:-1] == DRIVING) & (status[1:] == DRIVING)
     return np.where(both, np.diff(speed, axis=0) / dt_s, 0.0)
 
@@ -42,13 +39,30 @@ STOP_MPS = 0.1
 """A vehicle slower than this before the junction box counts as having stopped there [m/s]."""
 
 
-def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray,
-                  cols: tuple[np.ndarray, ...] | None = None) -> float:
+def stopped_share(observations: tuple[Observation, ...], box_entry_m: np.ndarray) -> float:
     """Share of the vehicles that entered which stood still (below `STOP_MPS`) before the box."""
-    speed, pos, status = cols or episode_columns(observations)
+    return _stopped_share(*episode_columns(observations), box_entry_m)
+
+
+def _stopped_share(speed: np.ndarray, pos: np.ndarray, status: np.ndarray, box_entry_m: np.ndarray) -> float:
     stopped = ((status == DRIVING) & (speed < STOP_MPS) & (pos < box_entry_m)).any(axis=0)
     entered = (status != WAITING).any(axis=0)
     return float(stopped[entered].mean()) if entered.any() else 0.0
+
+
+def episode_record(env: IntersectionEnv, observations: list[Observation], actions: list, rewards: list[float],
+                   drives: bool = True) -> EpisodeRecord:
+    """The record of the episode `env` has just played: the commanded accelerations clipped to the limit
+    (SUMO's own rules: the executed ones) and the metrics, from speed, position and status read out of
+    the observations once."""
+    observations, rewards = tuple(observations), np.asarray(rewards)
+    speed, pos, status = episode_columns(observations)
+    executed = _executed(speed, status, env.cfg.dt_s)
+    lim = env.cfg.accel_limit_mps2
+    acts = np.clip(np.nan_to_num(np.asarray(actions, dtype=float)), -lim, lim) if drives else executed
+    stopped = _stopped_share(speed, pos, status, np.array([r.box_entry_m for r in env.vehicle_routes]))
+    return EpisodeRecord(env.scenario, observations, acts, rewards, summarise(env, observations, rewards, executed,
+                                                                             stopped))
 
 
 def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario) -> EpisodeRecord:
@@ -65,16 +79,11 @@ def run_episode(env: IntersectionEnv, controller: Controller, scenario: Scenario
         observations.append(obs)
         if result.terminated or result.truncated:
             break
-    observations = tuple(observations)
-    cols = episode_columns(observations)
-    executed = executed_accels(observations, env.cfg.dt_s, cols)
-    lim = env.cfg.accel_limit_mps2
-    acts = np.clip(np.nan_to_num(np.asarray(actions, dtype=float)), -lim, lim) if controller.drives else executed
-    metrics = summarise(env, observations, np.asarray(rewards), executed, cols)
+    record = episode_record(env, observations, actions, rewards, controller.drives)
     extra = getattr(controller, "episode_metrics", None)  # a filtered controller's interventions
     if extra is not None:
-        metrics.update(extra())
-    return EpisodeRecord(scenario, observations, acts, np.asarray(rewards), metrics)
+        record.metrics.update(extra())
+    return record
 
 
 def _mean_s(delays_s: np.ndarray) -> float:
@@ -86,8 +95,8 @@ def _mean_s(delays_s: np.ndarray) -> float:
 
 
 def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewards: np.ndarray,
-              executed: np.ndarray, cols: tuple[np.ndarray, ...] | None = None) -> dict[str, float | int | bool]:
-    """The episode's metrics; `cols` are the observations' `episode_columns` where already read."""
+              executed: np.ndarray, stopped: float) -> dict[str, float | int | bool]:
+    """The episode's metrics; `executed` and `stopped` as `episode_record` worked them out."""
     last = observations[-1]
     all_left = sum(st == LEFT for st in last.status_codes) + env.dropped == len(last.status_codes)
     delays, human = env.delays_s(), np.array(env.human, dtype=bool)
@@ -103,7 +112,7 @@ def summarise(env: IntersectionEnv, observations: tuple[Observation, ...], rewar
         "mean_delay_s": _mean_s(delays),
         "mean_delay_automated_s": _mean_s(delays[~human]),
         "mean_delay_human_s": _mean_s(delays[human]),
-        "stopped_share": stopped_share(observations, np.array([r.box_entry_m for r in env.vehicle_routes]), cols),
+        "stopped_share": stopped,
         "vehicles_entered": sum(st != WAITING for st in last.status_codes),
         "vehicles_left": sum(st == LEFT for st in last.status_codes),
         "stuck": bool(not all_left and not (env.collision_sumo or env.collision_geometric)),

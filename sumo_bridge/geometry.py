@@ -100,7 +100,9 @@ def candidate_pairs(indices: list[int], front_x_m: list[float], front_y_m: list[
     return out, nearest - reach
 
 
-def _corners_py(x: float, y: float, hx: float, hy: float, length_m: float, width_m: float) -> list[tuple[float, float]]:
+def _corners_py(x: float, y: float, hx: float, hy: float, length_m: float,
+                width_m: float) -> list[tuple[float, float]]:
+    """Corners of the rectangle whose front bumper is at (x, y), heading (hx, hy)."""
     nx, ny = hy * width_m / 2, -hx * width_m / 2
     tx, ty = x - hx * length_m, y - hy * length_m
     return [(x + nx, y + ny), (x - nx, y - ny), (tx - nx, ty - ny), (tx + nx, ty + ny)]
@@ -121,7 +123,8 @@ def rectangles_overlap(a: tuple[float, float, float], b: tuple[float, float, flo
     dy = (a[1] - hay * half) - (b[1] - hby * half)
     if dx * dx + dy * dy > length_m * length_m + width_m * width_m + 1e-9:
         return False
-    ca, cb = _corners_py(a[0], a[1], hax, hay, length_m, width_m), _corners_py(b[0], b[1], hbx, hby, length_m, width_m)
+    ca = _corners_py(a[0], a[1], hax, hay, length_m, width_m)
+    cb = _corners_py(b[0], b[1], hbx, hby, length_m, width_m)
     for poly in (ca, cb):
         for k in range(2):
             ex, ey = poly[k + 1][0] - poly[k][0], poly[k + 1][1] - poly[k][1]
